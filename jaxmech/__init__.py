@@ -1,0 +1,34 @@
+"""jaxmech: differentiable constrained planar mechanisms under force/motion sliding-mode control."""
+
+from .dynamics import (
+    applied_force,
+    constraint_forces,
+    forward_dynamics,
+    multipliers,
+    normal_forces,
+    point_positions,
+    slider_positions,
+)
+from .engine import (
+    Body,
+    Geometry,
+    Mechanism,
+    assembly_margin,
+    christoffel,
+    constraint,
+    constraint_jacobian,
+    coriolis_matrix,
+    energy,
+    full_coordinates,
+    gravity_vector,
+    kinetic_energy,
+    mass_matrix,
+    model_terms,
+    newton_dependent,
+    potential_energy,
+    reduced_inertia,
+    velocity_map,
+    velocity_map_rate,
+)
+from .loads import Loads
+from .mechanisms import GEOMETRIES, PAPER_MECHANISMS, mechanism

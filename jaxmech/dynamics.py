@@ -1,0 +1,184 @@
+"""Forward dynamics, multipliers and constraint forces under applied loads and friction.
+
+The multipliers are affine in the applied generalised force (:class:`~jaxmech.engine.ModelTerms`),
+and so are the guide normal forces.  That makes the two algebraic loops of a closed-loop
+step exactly solvable:
+
+* force feedback ``λ_c = λ_d − K(λ − λ_d)`` with ``λ`` depending on ``Φ_Qᵀλ_c``
+  (paper Eqs. 15-17; DESIGN.md §4): a linear solve;
+* Coulomb friction ``F = −μ|N| sgn(v)`` with ``N`` the guide reaction that itself
+  depends on ``F``: a piecewise-linear equation in ``N``, solved by a fixed number of
+  Newton steps, which is exact once the sign of each ``N`` is found (the first step for
+  any ``μ`` small enough that ``|∂N/∂F| μ < 1``; four steps are taken).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .engine import Mechanism, ModelTerms, Params, accelerations, model_terms, resolve_params
+from .loads import Loads, friction_force
+
+NEWTON_STEPS = 4
+
+
+def point_positions(mech: Mechanism, Q, params: Params | None = None) -> dict:
+    """Named points (pins, sliders) as ``{name: array([x, y])}`` [m]."""
+    pts = mech.geometry.points(jnp.asarray(Q), resolve_params(mech, params))
+    return {k: jnp.stack(v) for k, v in pts.items()}
+
+
+def _slider_x(mech: Mechanism, p: Params):
+    def xs(Q):
+        pts = mech.geometry.points(Q, p)
+        return jnp.stack([pts[s][0] for s in mech.geometry.sliders]) if mech.geometry.sliders else jnp.zeros((0,), Q.dtype)
+
+    return xs
+
+
+def slider_positions(mech: Mechanism, Q, params: Params | None = None) -> jax.Array:
+    """Horizontal positions of the sliders, in ``mech.geometry.sliders`` order [m] (Eqs. 29, 41, 49-50)."""
+    return _slider_x(mech, resolve_params(mech, params))(jnp.asarray(Q))
+
+
+def slider_jacobian(mech: Mechanism, Q, params: Params | None = None) -> jax.Array:
+    """``∂x_s/∂Q``, shape ``(sliders, n)``: maps slider forces to generalised forces."""
+    return jax.jacfwd(_slider_x(mech, resolve_params(mech, params)))(jnp.asarray(Q))
+
+
+def applied_force(mech: Mechanism, Q, slider_force, params: Params | None = None) -> jax.Array:
+    """``Q^A = Σ_s f_s ∂x_s/∂Q`` for forces ``f_s`` along ``+x`` on the sliders [N]."""
+    J = slider_jacobian(mech, Q, params)
+    return J.T @ jnp.broadcast_to(jnp.asarray(slider_force, J.dtype), (J.shape[0],))
+
+
+class LoopSolution(NamedTuple):
+    """The algebraic part of one state: total generalised force and the forces it makes."""
+
+    G: jax.Array  # total applied generalised force (U + Q^A + friction), shape (n,)
+    lam: jax.Array  # multipliers λ, shape (m,)
+    lam_c: jax.Array  # force command λ_c (zeros without force feedback), shape (m,)
+    friction: jax.Array  # friction force on each slider along +x [N]
+    normal: jax.Array  # guide normal reaction on each slider (+ pushes up) [N]
+
+
+class ForceFeedback(NamedTuple):
+    """``U ∋ Φ_cᵀ λ_c`` with ``λ_c = λ_d − K(λ − λ_d)`` (Eq. 16); ``Φ_c`` the controller's Jacobian."""
+
+    Phi_c: jax.Array
+    K: jax.Array
+    lam_d: jax.Array
+
+
+def _guide_terms(mech: Mechanism, terms: ModelTerms, q, qd, p: Params) -> ModelTerms:
+    if mech.formulation == "guide":
+        return terms
+    return model_terms(mech.with_formulation("guide"), q, qd, p)
+
+
+def solve_loads(
+    mech: Mechanism,
+    terms: ModelTerms,
+    q,
+    qd,
+    G0,
+    loads: Loads | None = None,
+    feedback: ForceFeedback | None = None,
+    params: Params | None = None,
+) -> LoopSolution:
+    """Solve the force-feedback and friction loops exactly at one state.
+
+    Args:
+        terms: :func:`~jaxmech.engine.model_terms` of the plant at ``(q, q̇)``.
+        G0: applied generalised force without friction and without ``Φ_cᵀλ_c`` [N, N·m].
+        loads: friction model; ``None`` or ``friction=False`` means none.
+        feedback: the force loop of the controller, or ``None``.
+    """
+    p = resolve_params(mech, params)
+    geo = mech.geometry
+    m, dtype = mech.m, terms.M.dtype
+    ns = len(geo.sliders)
+    Jx = slider_jacobian(mech, terms.Q, p) if ns else jnp.zeros((0, mech.n), dtype)
+    lam0 = terms.P @ (G0 - terms.bias)
+    if feedback is not None:
+        K = feedback.K
+        I = jnp.eye(m, dtype=dtype)
+        C = terms.P @ feedback.Phi_c.T  # = I when controller and plant share the geometry
+        D = terms.P @ Jx.T
+        lhs = I + K @ C
+        E0 = jnp.linalg.solve(lhs, (I + K) @ feedback.lam_d - K @ lam0)
+        E1 = jnp.linalg.solve(lhs, -K @ D) if ns else jnp.zeros((m, 0), dtype)
+        Phi_c = feedback.Phi_c
+    else:
+        E0, E1 = jnp.zeros((m,), dtype), jnp.zeros((m, ns), dtype)
+        Phi_c = jnp.zeros((m, mech.n), dtype)
+
+    friction = jnp.zeros((ns,), dtype)
+    normal = jnp.zeros((ns,), dtype)
+    if ns and loads is not None and loads.friction:
+        gt = _guide_terms(mech, terms, q, qd, p)
+        rows = jnp.array(geo.guide_rows)
+        # normal force N = -λ_guide[rows], affine in the friction forces F: N = a + B F
+        a = -(gt.P @ (G0 - gt.bias) + gt.P @ Phi_c.T @ E0)[rows]
+        B = -(gt.P @ Jx.T + gt.P @ Phi_c.T @ E1)[rows]
+        v = Jx @ terms.Qd
+        mu = jnp.broadcast_to(loads.coulomb, (ns,))
+        slip = jnp.tanh(v / loads.smoothing)
+        visc = jnp.broadcast_to(loads.viscous, (ns,)) * v
+        N = a - B @ visc
+        for _ in range(NEWTON_STEPS):
+            residual = N - a - B @ friction_force(loads, N, v)
+            jac = jnp.eye(ns, dtype=dtype) + B * (mu * jnp.sign(N) * slip)[None, :]
+            N = N - jnp.linalg.solve(jac, residual)
+        normal = N
+        friction = friction_force(loads, N, v)
+    lam_c = E0 + E1 @ friction
+    G = G0 + Jx.T @ friction + Phi_c.T @ lam_c
+    lam = terms.P @ (G - terms.bias)
+    return LoopSolution(G, lam, lam_c if feedback is not None else jnp.zeros((m,), dtype), friction, normal)
+
+
+def _solve_open_loop(mech, q, qd, U, params, loads):
+    p = resolve_params(mech, params)
+    terms = model_terms(mech, q, qd, p)
+    U = jnp.asarray(U, terms.M.dtype)
+    G0 = U
+    if loads is not None:
+        G0 = U + applied_force(mech, terms.Q, loads.slider_force, p)
+    return terms, solve_loads(mech, terms, q, qd, G0, loads, None, p)
+
+
+def forward_dynamics(mech: Mechanism, q, qd, U, params: Params | None = None, loads: Loads | None = None):
+    """``q̈`` of the reduced dynamics ``A q̈ = Lᵀ(Q^A + U − N_C Q̇ − N_G − M L̇ q̇)`` (Eq. 9), shape ``(n−m,)``.
+
+    Args:
+        q, qd: independent coordinates and velocities, shape ``(n−m,)`` [rad, rad/s].
+        U: generalised control force on all ``n`` coordinates [N·m or N].
+        loads: slider forces and friction (:class:`~jaxmech.loads.Loads`), or ``None``.
+    """
+    terms, sol = _solve_open_loop(mech, q, qd, U, params, loads)
+    return accelerations(terms, sol.G)
+
+
+def multipliers(mech: Mechanism, q, qd, U, params: Params | None = None, loads: Loads | None = None):
+    """Lagrange multipliers ``λ`` (shape ``(m,)``) such that ``M Q̈ + N_C Q̇ + N_G = Q^A + U − Φ_Qᵀλ``.
+
+    What ``λ`` means depends on the formulation (DESIGN.md §3): ``"paper"``, the vertical
+    pin force at the crank-side joint [N]; ``"guide"``, minus the guide's normal force.
+    """
+    return _solve_open_loop(mech, q, qd, U, params, loads)[1].lam
+
+
+def constraint_forces(mech: Mechanism, q, qd, U, params: Params | None = None, loads: Loads | None = None):
+    """``F = −Φ_Qᵀ λ`` (Eq. 3), shape ``(n,)``: the paper's ``f_1 … f_n``."""
+    terms, sol = _solve_open_loop(mech, q, qd, U, params, loads)
+    return -terms.Phi_Q.T @ sol.lam
+
+
+def normal_forces(mech: Mechanism, q, qd, U, params: Params | None = None, loads: Loads | None = None):
+    """Guide normal reaction on each slider [N] (positive pushes the slider up): ``−λ_guide`` of its guide row."""
+    lam = multipliers(mech.with_formulation("guide"), q, qd, U, params, loads)
+    return -lam[jnp.array(mech.geometry.guide_rows, dtype=int)]

@@ -1,0 +1,25 @@
+"""The mechanism registry: ``mechanism(name, formulation="paper", **param_overrides)``."""
+
+from ..engine import Mechanism, make_mechanism
+from . import four_bar, quick_return, slider_crank, toggle
+
+GEOMETRIES = {g.name: g for g in (slider_crank.GEOMETRY, quick_return.GEOMETRY, toggle.GEOMETRY, four_bar.GEOMETRY)}
+PAPER_MECHANISMS = ("slider_crank", "quick_return", "toggle")
+
+
+def mechanism(name: str, formulation: str = "paper", **param_overrides) -> Mechanism:
+    """Build a mechanism model by name with DESIGN.md §2 defaults.
+
+    Args:
+        name: ``"slider_crank"``, ``"quick_return"``, ``"toggle"`` or ``"four_bar"``.
+        formulation: ``"paper"`` (default; λ as in the paper's figures) or ``"guide"``
+            (λ is minus the guide normal force); DESIGN.md §3.
+        **param_overrides: any default parameter by name, in SI units.
+
+    Raises:
+        ValueError: unknown name, formulation or parameter; non-positive masses or
+            lengths; a geometry that cannot assemble.
+    """
+    if name not in GEOMETRIES:
+        raise ValueError(f"unknown mechanism {name!r}: choose one of {', '.join(GEOMETRIES)}")
+    return make_mechanism(GEOMETRIES[name], formulation, param_overrides)

@@ -1,0 +1,64 @@
+"""Gradients through the model with respect to parameters and states, against central differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmech as jm
+from jaxmech.engine import newton_dependent
+
+from conftest import ALL
+
+PARAM = {"slider_crank": "l", "quick_return": "R", "toggle": "r3", "four_bar": "b"}
+MASS = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB", "four_bar": "mb"}
+
+
+def _central(f, x, h):
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_gradients_match_central_differences(name):
+    mech = jm.mechanism(name)
+    q0 = jnp.array([mech.geometry.q0[0] + 0.3])
+    qd0 = jnp.array([1.3])
+    U = jnp.linspace(0.2, -0.4, mech.n)
+
+    def out(params, q, qd):
+        qdd = jm.forward_dynamics(mech, q, qd, U, params=params)[0]
+        lam = jm.multipliers(mech, q, qd, U, params=params)
+        return qdd + jnp.sum(jnp.sin(lam))
+
+    grads = jax.jit(jax.grad(out, argnums=(0, 1, 2)))(mech.params, q0, qd0)
+    f = jax.jit(out)
+    for key in (PARAM[name], MASS[name]):
+        h = 1e-6 * abs(float(mech.params[key]))
+        fd = _central(lambda x: f({**mech.params, key: x}, q0, qd0), mech.params[key], h)
+        g = grads[0][key]
+        assert np.isfinite(g)
+        np.testing.assert_allclose(g, fd, rtol=2e-6, atol=1e-8 * max(1.0, abs(float(fd))))
+    for i, x in ((1, q0), (2, qd0)):
+        fd = _central(lambda v: f(mech.params, *( (v, qd0) if i == 1 else (q0, v))), x, 1e-6)
+        np.testing.assert_allclose(grads[i], fd, rtol=2e-6, atol=1e-7)
+
+
+def test_newton_dependent_matches_closed_form_and_its_derivative():
+    mech = jm.mechanism("four_bar")
+    geo, p = mech.geometry, mech.params
+
+    def p_newton(theta, b):
+        prm = {**p, "b": b}
+        q = jnp.array([theta])
+        guess = geo.dependent(q, prm) + 0.05  # perturbed start, same branch
+        return newton_dependent(geo.constraint, q, guess, prm)
+
+    def p_closed(theta, b):
+        return geo.dependent(jnp.array([theta]), {**p, "b": b})
+
+    for theta in (0.0, 1.0, 2.5, 4.0):
+        np.testing.assert_allclose(p_newton(theta, p["b"]), p_closed(theta, p["b"]), rtol=0, atol=1e-14)
+        for arg in (0, 1):
+            jn = jax.jacfwd(p_newton, argnums=arg)(theta, p["b"])
+            jc = jax.jacfwd(p_closed, argnums=arg)(theta, p["b"])
+            np.testing.assert_allclose(jn, jc, rtol=1e-10, atol=1e-12)

@@ -1,0 +1,41 @@
+"""λ from the reduced formula against a direct solve of the full KKT system."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmech as jm
+
+from conftest import ALL, random_states
+
+
+@pytest.mark.parametrize("formulation", ["paper", "guide"])
+@pytest.mark.parametrize("name", ALL)
+def test_multipliers_match_kkt(name, formulation, rng):
+    mech = jm.mechanism(name, formulation)
+    n, m = mech.n, mech.m
+    q, qd = random_states(name, rng, 32)
+    U = rng.normal(size=(32, n))
+    force = rng.normal(size=(32, len(mech.geometry.sliders)))
+
+    @jax.jit
+    def both(q, qd, U, f):
+        loads = jm.Loads(slider_force=f, friction=False)
+        Q = jm.full_coordinates(mech, q)
+        Qd = jm.velocity_map(mech, q) @ qd
+        M = jm.mass_matrix(mech, Q)
+        h = jm.coriolis_matrix(mech, Q, Qd) @ Qd + jm.gravity_vector(mech, Q)
+        Phi_Q = jm.constraint_jacobian(mech, Q)
+        Phi_dot_Qd = jnp.einsum("kij,i,j->k", jax.hessian(lambda Q_: jm.constraint(mech, Q_))(Q), Qd, Qd)
+        G = U + jm.applied_force(mech, Q, f)
+        kkt = jnp.block([[M, Phi_Q.T], [Phi_Q, jnp.zeros((m, m))]])
+        sol = jnp.linalg.solve(kkt, jnp.concatenate([G - h, -Phi_dot_Qd]))
+        Qdd_reduced = jm.velocity_map(mech, q) @ jm.forward_dynamics(mech, q, qd, U, loads=loads) + jm.velocity_map_rate(mech, q, qd) @ qd
+        return sol[n:], jm.multipliers(mech, q, qd, U, loads=loads), sol[:n], Qdd_reduced
+
+    for i in range(32):
+        lam_kkt, lam, Qdd_kkt, Qdd = both(q[i], qd[i], U[i], force[i])
+        scale = max(1.0, float(np.abs(lam_kkt).max()))
+        np.testing.assert_allclose(lam, lam_kkt, rtol=0, atol=1e-10 * scale)
+        np.testing.assert_allclose(Qdd, Qdd_kkt, rtol=0, atol=1e-10 * max(1.0, float(np.abs(Qdd_kkt).max())))
