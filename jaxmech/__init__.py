@@ -32,3 +32,7 @@ from .engine import (
 )
 from .loads import Loads
 from .mechanisms import GEOMETRIES, PAPER_MECHANISMS, mechanism
+from .control import Gains, control, sliding_surface
+from .integrators import INTEGRATORS
+from .reference import Reference, periodic, quintic, setpoint
+from .simulate import MAX_STEPS, STATUS_NAMES, Trajectory, simulate

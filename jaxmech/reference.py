@@ -1,0 +1,87 @@
+"""References ``q_d(t)`` (with ``q̇_d``, ``q̈_d``) and ``λ_d(t)`` for the controller (paper §3.1).
+
+A :class:`Reference` is a pytree (its kind static), so batches of references ``vmap``.
+
+* :func:`setpoint`: constant ``q_d`` — the paper's simulations.
+* :func:`quintic`: smooth point-to-point move from ``q_start`` to ``q_end`` in ``duration``
+  seconds with zero velocity and acceleration at both ends, then held.
+* :func:`periodic`: ``q_d = q_center + amplitude sin(2π t / period)``.
+
+``λ_d(t) = lambda_d + lambda_amplitude sin(2π t / lambda_period)`` (constant by default) [N].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+KINDS = ("setpoint", "quintic", "periodic")
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["q_start", "q_end", "duration", "amplitude", "period", "lambda_d", "lambda_amplitude", "lambda_period"],
+    meta_fields=["kind"],
+)
+@dataclass(frozen=True)
+class Reference:
+    """A desired motion and multiplier.  Build it with :func:`setpoint`, :func:`quintic`, :func:`periodic`."""
+
+    kind: str
+    q_start: jax.Array
+    q_end: jax.Array
+    duration: jax.Array
+    amplitude: jax.Array
+    period: jax.Array
+    lambda_d: jax.Array
+    lambda_amplitude: jax.Array
+    lambda_period: jax.Array
+
+
+def _ref(kind, q_start, q_end, duration=1.0, amplitude=0.0, period=1.0, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0):
+    f = lambda x: jnp.atleast_1d(jnp.asarray(x, dtype=jnp.result_type(float)))  # noqa: E731
+    return Reference(kind, f(q_start), f(q_end), f(duration)[0], f(amplitude), f(period)[0], f(lambda_d),
+                     f(lambda_amplitude), f(lambda_period)[0])
+
+
+def setpoint(q_d, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
+    """Constant set-point ``q_d`` [rad] and desired multiplier ``λ_d`` [N] (a scalar or one per constraint)."""
+    return _ref("setpoint", q_d, q_d, lambda_d=lambda_d, lambda_amplitude=lambda_amplitude, lambda_period=lambda_period)
+
+
+def quintic(q_start, q_end, duration, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
+    """Minimum-jerk move ``q_start → q_end`` [rad] over ``duration`` [s], then held."""
+    return _ref("quintic", q_start, q_end, duration, lambda_d=lambda_d, lambda_amplitude=lambda_amplitude,
+                lambda_period=lambda_period)
+
+
+def periodic(q_center, amplitude, period, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
+    """``q_d = q_center + amplitude sin(2πt/period)`` [rad, rad, s]."""
+    return _ref("periodic", q_center, q_center, amplitude=amplitude, period=period, lambda_d=lambda_d,
+                lambda_amplitude=lambda_amplitude, lambda_period=lambda_period)
+
+
+def evaluate(ref: Reference, t):
+    """``(q_d, q̇_d, q̈_d, λ_d)`` at time ``t`` [s]."""
+    w_l = 2.0 * jnp.pi / ref.lambda_period
+    lam_d = ref.lambda_d + ref.lambda_amplitude * jnp.sin(w_l * t)
+    if ref.kind == "setpoint":
+        zero = jnp.zeros_like(ref.q_end)
+        return ref.q_end, zero, zero, lam_d
+    if ref.kind == "quintic":
+        T = ref.duration
+        s = jnp.clip(t / T, 0.0, 1.0)
+        inside = (t < T).astype(ref.q_end.dtype)
+        h = 10 * s**3 - 15 * s**4 + 6 * s**5
+        dh = (30 * s**2 - 60 * s**3 + 30 * s**4) / T * inside
+        ddh = (60 * s - 180 * s**2 + 120 * s**3) / T**2 * inside
+        delta = ref.q_end - ref.q_start
+        return ref.q_start + delta * h, delta * dh, delta * ddh, lam_d
+    if ref.kind == "periodic":
+        w = 2.0 * jnp.pi / ref.period
+        return (ref.q_end + ref.amplitude * jnp.sin(w * t), ref.amplitude * w * jnp.cos(w * t),
+                -ref.amplitude * w**2 * jnp.sin(w * t), lam_d)
+    raise ValueError(f"unknown reference kind {ref.kind!r}: choose one of {', '.join(KINDS)}")
