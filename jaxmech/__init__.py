@@ -36,3 +36,4 @@ from .control import Gains, control, sliding_surface
 from .integrators import INTEGRATORS
 from .reference import Reference, periodic, quintic, setpoint
 from .simulate import MAX_STEPS, STATUS_NAMES, Trajectory, simulate
+from . import integrators, metrics, reference  # noqa: E402  (submodules as namespaces: jm.metrics.settling_time)

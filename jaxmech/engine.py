@@ -404,11 +404,14 @@ def is_singular(mech: Mechanism, q, params: Params | None = None) -> Array:
     return ~(jnp.all(jnp.isfinite(Q)) & (margin > SINGULAR_MARGIN))
 
 
+_is_singular_jit = jax.jit(is_singular)
+
+
 def check_assembly(mech: Mechanism, q, params: Params | None = None) -> None:
     """Raise ``ValueError`` if the mechanism cannot assemble at the concrete angle ``q``."""
     p = resolve_params(mech, params)
     qa = jnp.atleast_1d(jnp.asarray(q, dtype=float))
     if qa.shape != (mech.dof,):
         raise ValueError(f"{mech.name}: q={q} must have {mech.dof} entr{'y' if mech.dof == 1 else 'ies'} ({mech.geometry.coordinates[mech.m:]})")
-    if not bool(mech.geometry.assembles(qa, p)) or bool(is_singular(mech, qa, p)):
+    if not bool(mech.geometry.assembles(qa, p)) or bool(_is_singular_jit(mech, qa, p)):
         raise ValueError(f"{mech.name}: cannot assemble at {mech.geometry.coordinates[mech.m]}={float(qa[0])} rad with these lengths")

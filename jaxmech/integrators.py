@@ -12,20 +12,30 @@ dynamics.  All are explicit and jit/vmap/grad-safe; the rollout over time is a
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
+
+
+_RK4_C = (0.0, 0.5, 0.5, 1.0)  # stage times; stage i starts from x + c_i dt k_{i-1}
+_RK4_B = (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)
+
 
 def rk4(f, t, x, dt):
+    """Classical RK4.  The four stages run as a ``lax.scan`` so that ``f`` is compiled once, not four times."""
     q, v = x
-    a1 = f(t, q, v)
-    q2, v2 = q + 0.5 * dt * v, v + 0.5 * dt * a1
-    a2 = f(t + 0.5 * dt, q2, v2)
-    q3, v3 = q + 0.5 * dt * v2, v + 0.5 * dt * a2
-    a3 = f(t + 0.5 * dt, q3, v3)
-    q4, v4 = q + dt * v3, v + dt * a3
-    a4 = f(t + dt, q4, v4)
-    return (
-        q + dt / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4),
-        v + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-    )
+    dtype = q.dtype
+    coeffs = (jnp.asarray(_RK4_C, dtype), jnp.asarray(_RK4_B, dtype))
+
+    def stage(carry, cb):
+        kq, kv, sq, sv = carry
+        c, b = cb
+        qs, vs = q + c * dt * kq, v + c * dt * kv
+        a = f(t + c * dt, qs, vs)
+        return (vs, a, sq + b * vs, sv + b * a), None
+
+    zero = jnp.zeros_like(q)
+    (_, _, sq, sv), _ = jax.lax.scan(stage, (zero, zero, zero, jnp.zeros_like(v)), coeffs)
+    return q + dt * sq, v + dt * sv
 
 
 def euler(f, t, x, dt):

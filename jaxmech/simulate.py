@@ -25,7 +25,11 @@ from .engine import (
     SINGULAR_MARGIN,
     Mechanism,
     accelerations,
+    assembly_margin,
     check_assembly,
+    constraint_jacobian,
+    full_coordinates,
+    length_scale,
     model_terms,
     reduced_inertia,
     resolve_params,
@@ -140,9 +144,10 @@ def _rollout(mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, dt, *, reg
         q, qd, k, status, t_status = carry
         t = k * dt
         q_new, qd_new = step(f, t, (q, qd), dt)
-        terms_new = model_terms(mech, q_new, qd_new, plant_p)
-        finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & jnp.all(jnp.isfinite(terms_new.Q))
-        singular = finite & ~(terms_new.margin > SINGULAR_MARGIN)
+        Q_new = full_coordinates(mech, q_new, plant_p)
+        margin = assembly_margin(constraint_jacobian(mech, Q_new, plant_p), mech.m, length_scale(mech, plant_p))
+        finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & jnp.all(jnp.isfinite(Q_new))
+        singular = finite & ~(margin > SINGULAR_MARGIN)
         new_status = jnp.where(finite, jnp.where(singular, SINGULAR, OK), NON_FINITE)
         fail_now = (status == OK) & (new_status != OK)
         running = (status == OK) & (new_status == OK)
@@ -152,15 +157,15 @@ def _rollout(mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, dt, *, reg
         status = jnp.where(status == OK, new_status, status)
         return (q, qd, k + 1, status, t_status), None
 
-    def save_block(carry, _):
-        carry, _ = jax.lax.scan(one_step, carry, None, length=save_every)
-        q, qd, k = carry[0], carry[1], carry[2]
-        return carry, observe(k * dt, q, qd)
+    def save_block(carry, index):
+        # observe the state at the start of the block, then advance it (except after the last sample)
+        obs = observe(carry[2] * dt, carry[0], carry[1])
+        advance = lambda c: jax.lax.scan(one_step, c, None, length=save_every)[0]  # noqa: E731
+        carry = jax.lax.cond(index < n_save - 1, advance, lambda c: c, carry)
+        return carry, obs
 
     init = (q0, qd0, jnp.zeros((), dtype), jnp.asarray(OK), jnp.asarray(jnp.inf, dtype))
-    first = observe(jnp.zeros((), dtype), q0, qd0)
-    final, rest = jax.lax.scan(save_block, init, None, length=n_save - 1)
-    out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], axis=0), first, rest)
+    final, out = jax.lax.scan(save_block, init, jnp.arange(n_save))
     return out, final[3], final[4]
 
 
@@ -178,6 +183,8 @@ def sliding_rate(mech: Mechanism, q, params=None) -> jax.Array:
 def suggested_dt(mech: Mechanism, q_start, q_end, integrator: str = "rk4", params=None) -> float:
     """The largest of ``{1, 2, 5}·10^k`` s at most 1 ms that keeps ``dt·rate`` ≤ half the stability limit on the path."""
     rate = _max_rate(mech, q_start, q_end, params)
+    if not math.isfinite(rate):
+        return 1e-3
     limit = 0.5 * STABILITY_LIMIT[integrator] / rate
     for k in range(3, 9):
         for mant in (5, 2, 1):
@@ -187,9 +194,15 @@ def suggested_dt(mech: Mechanism, q_start, q_end, integrator: str = "rk4", param
     return 1e-9
 
 
+@jax.jit
+def _path_rate(mech, q_start, q_end, params):
+    qs = jnp.linspace(q_start, q_end, 17)
+    return jnp.nanmax(jax.vmap(lambda q: sliding_rate(mech, q, params))(qs))  # NaN where it cannot assemble
+
+
 def _max_rate(mech, q_start, q_end, params):
-    qs = jnp.linspace(jnp.atleast_1d(jnp.asarray(q_start, float)), jnp.atleast_1d(jnp.asarray(q_end, float)), 17)
-    return float(jnp.max(jax.vmap(lambda q: sliding_rate(mech, q, params))(qs)))
+    as_vec = lambda x: jnp.atleast_1d(jnp.asarray(x, float))  # noqa: E731
+    return float(_path_rate(mech, as_vec(q_start), as_vec(q_end), params))
 
 
 def _concrete(*trees) -> bool:

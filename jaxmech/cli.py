@@ -1,0 +1,246 @@
+"""The ``jaxmech`` command line: ``reproduce``, ``simulate``, ``models``.
+
+Errors in the input end the program with one line on stderr and exit status 2; a
+simulation that stops (singular or non-finite) writes what it computed and exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import warnings
+from pathlib import Path
+
+EPILOG_UNITS = "Units: SI throughout — angles in rad, times in s, forces in N, torques in N·m, lengths in m, masses in kg."
+
+
+def _setup_jax() -> None:
+    """float64 and a persistent compilation cache, at the CLI's entry point only."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    cache = os.environ.get("JAXMECH_CACHE_DIR", str(Path.home() / ".cache" / "jaxmech" / "xla"))
+    if cache:
+        try:
+            Path(cache).mkdir(parents=True, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", cache)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+            jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        except OSError:
+            pass
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None):
+    print(f"jaxmech: warning: {message}", file=sys.stderr)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        print(f"jaxmech: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _param_pair(text: str):
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--param {text!r} must look like NAME=VALUE, e.g. m2=1.3")
+    k, v = text.split("=", 1)
+    try:
+        return k.strip(), float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--param {text!r}: {v!r} is not a number") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .mechanisms import GEOMETRIES
+
+    names = list(GEOMETRIES)
+    p = _Parser(prog="jaxmech", description="Differentiable force/motion sliding-mode control of planar mechanisms (JAX).",
+                epilog=EPILOG_UNITS)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("reproduce", help="reproduce the paper's Figures 5-11 and report which claims hold",
+                       description="Simulate the paper's three mechanisms with its gains (Λ = 5, ᾱ = α = 1, λ_d = 15), "
+                                   "write the panels of Figures 5-11 as PNG files, metrics.json and report.md (a claims "
+                                   "table).  Takes under a minute on 2 cores.", epilog=EPILOG_UNITS)
+    r.add_argument("--out", default="reproduce", help="output folder (created if missing; default: ./reproduce)")
+
+    s = sub.add_parser("simulate", help="simulate one mechanism under the SMC and write .npz, .json and a PNG",
+                       description="Simulate MECH under the force/motion SMC of the paper (Eq. 15) and write "
+                                   "trajectory.npz (every field of the Trajectory), summary.json (inputs, metrics, "
+                                   "status) and response.png.", epilog=EPILOG_UNITS)
+    s.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
+    s.add_argument("--formulation", choices=["paper", "guide"], default="paper",
+                   help="which Lagrangian defines λ: 'paper' (vertical pin force, the paper's figures) or 'guide' "
+                        "(minus the guide's normal force); the motion is the same (default: paper)")
+    s.add_argument("--param", type=_param_pair, action="append", default=[], metavar="NAME=VALUE",
+                   help="override a plant parameter, e.g. --param m2=1.3 (repeatable; SI units; `jaxmech models` lists them)")
+    g = s.add_argument_group("gains (paper §3)")
+    g.add_argument("--Lambda", type=float, default=5.0, help="Λ, sliding-surface slope s1 = ė + Λe [1/s] (default 5)")
+    g.add_argument("--K", type=float, default=20.0, help="K, force feedback λ_c = λ_d − K(λ − λ_d) [-] (default 20)")
+    g.add_argument("--eps", type=float, default=0.05,
+                   help="ε, boundary layer of sat/tanh, in units of s1ᵀLᵀY1 [N·m·rad/s] (default 0.05)")
+    g.add_argument("--alpha-bar", type=float, default=1.0, help="ᾱ, switching amplitude [-] (default 1)")
+    g.add_argument("--alpha", type=float, default=1.0, help="α, regressor parameter [-] (default 1)")
+    g.add_argument("--switching", choices=["sat", "tanh", "sign"], default="sat", help="switching function (default sat)")
+    g.add_argument("--regressor", choices=["reference", "desired"], default="reference",
+                   help="Y1 built on q_r (Slotine-Li, the proof's form; default) or on q_d (Eq. 37)")
+    ref = s.add_argument_group("reference")
+    ref.add_argument("--reference", choices=["setpoint", "quintic", "periodic"], default="setpoint",
+                     help="setpoint: constant target; quintic: smooth move q0 → target in --duration; periodic: "
+                          "target + amplitude·sin(2πt/period) (default setpoint)")
+    ref.add_argument("--q0", type=float, default=None, help="initial crank angle [rad] (default: the paper's)")
+    ref.add_argument("--qd0", type=float, default=0.0, help="initial crank rate [rad/s] (default 0)")
+    ref.add_argument("--target", type=float, default=None, help="target crank angle θ_d [rad] (default: the paper's)")
+    ref.add_argument("--duration", type=float, default=0.5, help="quintic move time [s] (default 0.5)")
+    ref.add_argument("--amplitude", type=float, default=0.2, help="periodic amplitude [rad] (default 0.2)")
+    ref.add_argument("--period", type=float, default=1.0, help="periodic period [s] (default 1)")
+    ref.add_argument("--lambda-d", type=float, default=15.0, help="desired multiplier λ_d [N] (default 15)")
+    ld = s.add_argument_group("loads on the sliders")
+    ld.add_argument("--slider-force", type=float, default=0.0,
+                    help="known force along +x on every slider (P, F_E, F_C), compensated by the controller [N]")
+    ld.add_argument("--friction", type=float, default=0.0,
+                    help="Coulomb coefficient μ on every slider, with the actual guide normal force; unknown to the controller")
+    ld.add_argument("--viscous", type=float, default=0.0, help="viscous friction on every slider [N·s/m]")
+    ld.add_argument("--smoothing", type=float, default=0.01, help="velocity scale of tanh that smooths sgn(v) [m/s]")
+    num = s.add_argument_group("numerics and output")
+    num.add_argument("--t-final", type=float, default=2.0, help="horizon [s] (default 2)")
+    num.add_argument("--dt", type=float, default=None,
+                     help="fixed step [s] (default: 1 ms, or less where the sliding mode is stiff, e.g. 0.2 ms for the toggle)")
+    num.add_argument("--integrator", choices=["rk4", "heun", "euler", "semi_implicit_euler"], default="rk4",
+                     help="fixed-step integrator (default rk4)")
+    num.add_argument("--save-dt", type=float, default=0.005, help="output sample interval [s] (default 0.005)")
+    num.add_argument("--out", default=None, help="output folder (default ./out/simulate-MECH)")
+
+    sub.add_parser("models", help="print each mechanism's model at its initial configuration",
+                   description="Print, for each mechanism, its parameters, Q, M, A = LᵀML, L, N_G and λ at rest at the "
+                               "paper's initial angle.", epilog=EPILOG_UNITS)
+    return p
+
+
+def _cmd_models(args) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import engine
+    from .dynamics import multipliers
+    from .mechanisms import GEOMETRIES, mechanism
+
+    np.set_printoptions(precision=6, suppress=False, linewidth=120)
+    for name, geo in GEOMETRIES.items():
+        mech = mechanism(name)
+        q = jnp.array(geo.q0)
+        Q = engine.full_coordinates(mech, q)
+        print(f"== {name}: {geo.description}")
+        print(f"   params: " + ", ".join(f"{k}={float(v):.6g}" for k, v in mech.params.items()))
+        print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {geo.coordinates[-1]} = {geo.q0[0]}")
+        print(f"   M(Q) =\n{np.asarray(engine.mass_matrix(mech, Q))}")
+        print(f"   L = {np.asarray(engine.velocity_map(mech, q))[:, 0]},  A = LᵀML = {float(engine.reduced_inertia(mech, q)[0, 0]):.6g} kg·m²")
+        print(f"   N_G = {np.asarray(engine.gravity_vector(mech, Q))},  λ at rest (U = 0) = "
+              f"{np.asarray(multipliers(mech, q, jnp.zeros(1), jnp.zeros(mech.n)))} N")
+    return 0
+
+
+def _cmd_simulate(args) -> int:
+    import numpy as np
+
+    from . import metrics
+    from ._files import ensure_writable_dir, write_json, write_npz
+    from .control import Gains
+    from .loads import Loads
+    from .mechanisms import mechanism
+    from .plotting import panel_figure
+    from .reference import periodic, quintic, setpoint
+    from .simulate import simulate, suggested_dt
+
+    mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
+    geo = mech.geometry
+    q0 = geo.q0[0] if args.q0 is None else args.q0
+    target = geo.q_target[0] if args.target is None else args.target
+    if args.reference == "setpoint":
+        ref = setpoint(target, args.lambda_d)
+    elif args.reference == "quintic":
+        if not args.duration > 0:
+            raise ValueError(f"--duration={args.duration} must be > 0")
+        ref = quintic(q0, target, args.duration, args.lambda_d)
+    else:
+        if not args.period > 0:
+            raise ValueError(f"--period={args.period} must be > 0")
+        ref = periodic(target, args.amplitude, args.period, args.lambda_d)
+    dt = args.dt if args.dt is not None else suggested_dt(mech, q0, target, args.integrator)
+    if not dt > 0:
+        raise ValueError(f"--dt={dt} must be > 0")
+    if not args.save_dt > 0:
+        raise ValueError(f"--save-dt={args.save_dt} must be > 0")
+    n_steps = round(args.t_final / dt) if args.t_final > 0 else 0
+    save_every = max(1, round(args.save_dt / dt))
+    while n_steps and n_steps % save_every:  # the largest block that divides the run
+        save_every -= 1
+    has_loads = args.friction or args.viscous or args.slider_force
+    if args.friction < 0 or args.viscous < 0:
+        raise ValueError(f"--friction={args.friction} and --viscous={args.viscous} must be non-negative")
+    if has_loads and not geo.sliders:
+        raise ValueError(f"{mech.name} has no sliders: --friction, --viscous and --slider-force do not apply")
+    if not args.smoothing > 0:
+        raise ValueError(f"--smoothing={args.smoothing} must be > 0")
+    loads = Loads(slider_force=args.slider_force, coulomb=args.friction, viscous=args.viscous,
+                  smoothing=args.smoothing, friction=bool(args.friction or args.viscous)) if has_loads else None
+    gains = Gains(Lambda=args.Lambda, K=args.K, eps=args.eps, alpha_bar=args.alpha_bar, alpha=args.alpha)
+    out = ensure_writable_dir(args.out or Path("out") / f"simulate-{mech.name}")
+    print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps) ...",
+          file=sys.stderr)
+    traj = simulate(mech, gains, ref, [q0], [args.qd0], args.t_final, dt, regressor=args.regressor,
+                    switching=args.switching, integrator=args.integrator, save_every=save_every, loads=loads)
+    fields = {k: getattr(traj, k) for k in ("t", "q", "qd", "Q", "q_d", "lam", "lam_d", "lam_c", "U", "tau", "s1",
+                                             "f", "x", "friction", "normal")}
+    summary = {
+        "mechanism": mech.name, "formulation": mech.formulation, "params": {k: float(v) for k, v in mech.params.items()},
+        "gains": {"Lambda": args.Lambda, "K": args.K, "eps": args.eps, "alpha_bar": args.alpha_bar, "alpha": args.alpha},
+        "reference": {"kind": args.reference, "q0": q0, "target": target, "lambda_d": args.lambda_d},
+        "numerics": {"t_final": args.t_final, "dt": dt, "integrator": args.integrator, "save_every": save_every,
+                     "switching": args.switching, "regressor": args.regressor},
+        "loads": {"slider_force": args.slider_force, "coulomb": args.friction, "viscous": args.viscous},
+        "status": traj.status_message(), "t_status": float(traj.t_status),
+        "metrics": metrics.summary(traj), "sliders": list(geo.sliders),
+    }
+    write_npz(out / "trajectory.npz", status=traj.status, t_status=traj.t_status, **fields)
+    write_json(out / "summary.json", summary)
+    panels = ["theta", "tau", "s1", "lam"] + (["xB" if geo.sliders[0] == "B" else "xC"] if geo.sliders else []) + ["f1"]
+    panel_figure(out / "response.png", f"{mech.name}: Λ = {args.Lambda:g}, K = {args.K:g}, ε = {args.eps:g}", panels,
+                 [(mech.name, traj)], {"theta": target, "lam": args.lambda_d})
+    m = summary["metrics"]
+    print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
+          f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
+    print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'}, {out / 'response.png'}")
+    if traj.status_message() != "ok":
+        print(f"jaxmech: simulation stopped: {traj.status_message()} (results up to then are in {out})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from .reproduce import reproduce
+
+    reproduce(args.out, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_jax()
+    warnings.showwarning = _warning_line
+    try:
+        return {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "models": _cmd_models}[args.command](args)
+    except ValueError as exc:
+        print(f"jaxmech: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return 0
+    except KeyboardInterrupt:
+        print("jaxmech: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

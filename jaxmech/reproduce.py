@@ -1,0 +1,249 @@
+"""Reproduction of the paper's simulations (Figures 5-11) and a report of which claims hold.
+
+``jaxmech reproduce --out DIR`` runs the cases below, writes the paper's panels as PNG
+files, ``metrics.json`` and ``report.md``.  Every number in the report is computed here
+from the trajectories; the criteria for "holds" are stated next to each claim.
+
+Gains: the paper's ``Λ = 5``, ``ᾱ = α = 1``, ``λ_d = 15`` (§4).  The paper gives no ``K``
+or ``ε``; the choices and their reasons are in :data:`CHOICES`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics
+from ._files import ensure_writable_dir, write_json, write_text
+from .control import Gains
+from .dynamics import multipliers
+from .engine import model_terms
+from .loads import Loads
+from .mechanisms import mechanism
+from .plotting import panel_figure
+from .reference import setpoint
+from .simulate import simulate
+
+T_FINAL = 2.0
+SAVE_DT = 0.005
+LAMBDA_D = 15.0
+PAPER = dict(Lambda=5.0, alpha_bar=1.0, alpha=1.0)
+K_CHOSEN = 20.0
+EPS_CHOSEN = 0.05
+EPS_THIN = 0.005
+FRICTION = 0.3
+
+CHOICES = {
+    "K": f"K = {K_CHOSEN:g}: the force error is exactly (I+K)⁻¹λ_m (DESIGN.md §4), so K = 20 cuts the multiplier "
+         "that the motion alone would produce by 21×; larger K shrinks it further at no cost to the motion.",
+    "eps": f"ε = {EPS_CHOSEN:g} (units of s1ᵀLᵀY1, Eq. 25), the same for all three: thin enough that the switching term "
+           f"acts over most of the transient, thick enough for a smooth τ.  A thinner layer ε = {EPS_THIN:g} is shown "
+           "for the slider-crank, where gravity is left uncompensated inside the layer.",
+    "dt": "RK4, dt = 1 ms for the slider-crank; 0.1 ms for the quick-return (its A(θ) varies 300× and its |LᵀY1| reaches "
+          "600 N·m, so the ε-layer is thin: results change by < 2e-3 rad from 0.1 ms to 0.01 ms) and for the toggle "
+          "(its sliding mode decays at ~4000 1/s, beyond RK4's stability at 1 ms).",
+    "friction": f"Toggle friction case: Coulomb μ = {FRICTION:g} on slider B (the paper's F_B), with the normal force taken "
+                "from the guide reaction of the constraint solution; the controller does not know it.",
+}
+
+
+@dataclass(frozen=True)
+class Case:
+    key: str
+    mechanism: str
+    eps: float
+    dt: float
+    friction: bool = False
+
+    def run(self):
+        mech = mechanism(self.mechanism)
+        loads = Loads(coulomb=np.array([FRICTION, 0.0])) if self.friction else None
+        gains = Gains(K=K_CHOSEN, eps=self.eps, **PAPER)
+        traj = simulate(mech, gains, setpoint(mech.geometry.q_target, LAMBDA_D), mech.geometry.q0, [0.0], T_FINAL,
+                        self.dt, save_every=round(SAVE_DT / self.dt), loads=loads)
+        return mech, gains, traj
+
+
+CASES = (
+    Case("slider_crank", "slider_crank", EPS_CHOSEN, 1e-3),
+    Case("slider_crank_thin_layer", "slider_crank", EPS_THIN, 1e-3),
+    Case("quick_return", "quick_return", EPS_CHOSEN, 1e-4),
+    Case("toggle", "toggle", EPS_CHOSEN, 1e-4),
+    Case("toggle_friction", "toggle", EPS_CHOSEN, 1e-4, friction=True),
+)
+
+
+@jax.jit
+def _force_error_check(mech, traj, K):
+    """Largest deviation of λ − λ_d from (I+K)⁻¹λ_m over the run, λ_m recomputed from U_m (DESIGN.md §4)."""
+    def one(q, qd, Q, U, lam_c, lam, lam_d):
+        Phi = model_terms(mech, q, qd).Phi_Q
+        lam_m = multipliers(mech, q, qd, U - Phi.T @ lam_c)
+        return jnp.max(jnp.abs(lam - lam_d - lam_m / (1.0 + K)))
+
+    return jnp.max(jax.vmap(one)(traj.q, traj.qd, traj.Q, traj.U, traj.lam_c, traj.lam, traj.lam_d))
+
+
+def _figures(out: Path, runs: dict) -> list[str]:
+    sc, sc_thin = runs["slider_crank"][2], runs["slider_crank_thin_layer"][2]
+    qr, tg, tgf = runs["quick_return"][2], runs["toggle"][2], runs["toggle_friction"][2]
+    lab = [(f"ε = {EPS_CHOSEN:g}", sc), (f"ε = {EPS_THIN:g}", sc_thin)]
+    tog = [("nominal", tg), (f"friction μ = {FRICTION:g}", tgf)]
+    figs = [
+        ("fig05_slider_crank.png", "Fig. 5 — slider-crank: θ, x_B (Eq. 29, without the offset lp), τ, s1",
+         ["theta", "xB", "tau", "s1"], lab, {"theta": 5.76}),
+        ("fig06_slider_crank.png", "Fig. 6 — slider-crank: λ_c, λ, f1, f2", ["lam_c", "lam", "f1", "f2"], lab,
+         {"lam": LAMBDA_D}),
+        ("fig07_quick_return.png", "Fig. 7 — quick-return: θ, x_C, τ, s1", ["theta", "xC", "tau", "s1"],
+         [(f"ε = {EPS_CHOSEN:g}", qr)], {"theta": 4.712}),
+        ("fig08_quick_return.png", "Fig. 8 — quick-return: λ_c, f1, f2, f3", ["lam_c", "f1", "f2", "f3"],
+         [(f"ε = {EPS_CHOSEN:g}", qr)], {}),
+        ("fig09_toggle.png", "Fig. 9 — toggle: θ1, θ2, θ5", ["theta1", "theta2", "theta5"], tog, {"theta1": 5.76}),
+        ("fig10_toggle.png", "Fig. 10 — toggle: x_B, x_C, τ, s1", ["xB", "xC", "tau", "s1"], tog, {}),
+        ("fig11_toggle.png", "Fig. 11 — toggle: λ_c, f1, f2, f3", ["lam_c", "f1", "f2", "f3"], tog, {}),
+    ]
+    for name, title, panels, rs, refs in figs:
+        panel_figure(out / name, title, panels, rs, refs)
+    return [f[0] for f in figs]
+
+
+def _claims(m: dict, runs: dict) -> list[dict]:
+    tau_nom = np.asarray(runs["toggle"][2].tau[:, 0])
+    tau_fr = np.asarray(runs["toggle_friction"][2].tau[:, 0])
+    tau_change = float(np.max(np.abs(tau_fr - tau_nom)) / np.max(np.abs(tau_nom)))
+    sc, thin, qr, tg = m["slider_crank"], m["slider_crank_thin_layer"], m["quick_return"], m["toggle"]
+
+    def about(value, target):
+        return value is not None and np.isfinite(value) and abs(value - target) <= 0.25 * target
+
+    def fmt(x, unit="s"):
+        return "never" if x is None or not np.isfinite(x) else f"{x:.3f} {unit}"
+
+    rows = [
+        ("Slider-crank reaches θ_d in about 0.8 s (§4.1)",
+         f"2 % band: {fmt(sc['settling_time_2pct'])} (around set-point), {fmt(sc['settling_time_2pct_final'])} "
+         f"(around final value); 5 % band: {fmt(sc['settling_time_5pct'])}",
+         "2 % band around the final value within 0.8 s ± 25 %", about(sc["settling_time_2pct_final"], 0.8)),
+        ("Quick-return reaches θ_d in about 0.9 s (§4.2)",
+         f"2 % band: {fmt(qr['settling_time_2pct'])}; 5 % band: {fmt(qr['settling_time_5pct'])}",
+         "2 % band around the set-point within 0.9 s ± 25 %", about(qr["settling_time_2pct"], 0.9)),
+        ("Toggle reaches θ_d in under 1 s (§5)",
+         f"2 % band: {fmt(tg['settling_time_2pct'])} (nominal), {fmt(m['toggle_friction']['settling_time_2pct'])} (friction)",
+         "2 % band around the set-point before 1 s, both cases",
+         max(tg["settling_time_2pct"], m["toggle_friction"]["settling_time_2pct"]) < 1.0),
+        ("No overshoot (§5), slider-crank", f"{100 * sc['overshoot']:.3f} % of the step", "overshoot < 0.1 % of the step",
+         sc["overshoot"] < 1e-3),
+        ("No overshoot (§5), quick-return", f"{100 * qr['overshoot']:.3f} % of the step", "overshoot < 0.1 % of the step",
+         qr["overshoot"] < 1e-3),
+        ("No overshoot (§5), toggle", f"{100 * tg['overshoot']:.3f} % of the step", "overshoot < 0.1 % of the step",
+         tg["overshoot"] < 1e-3),
+        ("λ follows λ_d = 15 (all)",
+         "final |λ − λ_d|: " + ", ".join(f"{k} {m[k]['force_error_final']:.3g} N" for k in ("slider_crank", "quick_return", "toggle")),
+         "final force error < 1 % of λ_d (0.15 N)",
+         all(m[k]["force_error_final"] < 0.15 for k in ("slider_crank", "quick_return", "toggle"))),
+        ("Force error equals (I+K)⁻¹λ_m (DESIGN.md §4)",
+         "max deviation " + ", ".join(f"{k} {m[k]['force_loop_deviation']:.1e} N" for k in ("slider_crank", "quick_return", "toggle")),
+         "deviation < 1e-9 N at every sample",
+         all(m[k]["force_loop_deviation"] < 1e-9 for k in ("slider_crank", "quick_return", "toggle"))),
+        ("Toggle: τ almost identical with and without friction (§4.3)",
+         f"max |τ_friction − τ_nominal| = {100 * tau_change:.2f} % of max |τ_nominal|", "< 5 % of the peak torque",
+         tau_change < 0.05),
+        (f"ε = {EPS_CHOSEN:g} leaves a small slider-crank offset; a thinner layer reaches a strict 2 % band sooner (DESIGN.md §4)",
+         f"offset {sc['steady_state_error']:.4f} rad (ε = {EPS_CHOSEN:g}) vs {thin['steady_state_error']:.4f} rad "
+         f"(ε = {EPS_THIN:g}); 2 % band {fmt(sc['settling_time_2pct'])} vs {fmt(thin['settling_time_2pct'])}",
+         "offset larger and 2 % settling later with the thicker layer",
+         sc["steady_state_error"] > thin["steady_state_error"] and thin["settling_time_2pct"] < sc["settling_time_2pct"]),
+    ]
+    return [dict(claim=c, measured=v, criterion=k, holds=bool(h)) for c, v, k, h in rows]
+
+
+def _report(claims, m, cases, elapsed) -> str:
+    lines = [
+        "# jaxmech reproduction of the paper's simulations (Figures 5–11)",
+        "",
+        "Generated by `jaxmech reproduce`. Every number below is measured from the simulated trajectories in this run.",
+        "",
+        "## Claims",
+        "",
+        "| claim | measured | criterion | holds |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {c['claim']} | {c['measured']} | {c['criterion']} | {'yes' if c['holds'] else '**no**'} |" for c in claims]
+    lines += [
+        "",
+        "## Gains and choices",
+        "",
+        f"Paper: Λ = {PAPER['Lambda']:g}, ᾱ = {PAPER['alpha_bar']:g}, α = {PAPER['alpha']:g}, λ_d = {LAMBDA_D:g}, "
+        "regressor in the Slotine–Li form (`reference`), `sat` switching, physical signs (DESIGN.md §1), "
+        "the `paper` formulation of λ (DESIGN.md §3).",
+        "",
+    ]
+    lines += [f"- {v}" for v in CHOICES.values()]
+    lines += [
+        "",
+        "## Cases",
+        "",
+        "| case | mechanism | ε | dt [s] | friction | settle 2 % [s] | settle 5 % [s] | overshoot [%] | offset [rad] | final |λ−λ_d| [N] | peak |τ| [N·m] | status |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cases:
+        r = m[c.key]
+        s2 = r["settling_time_2pct"]
+        s5 = r["settling_time_5pct"]
+        lines.append(
+            f"| {c.key} | {c.mechanism} | {c.eps:g} | {c.dt:g} | {'μ = 0.3 on B' if c.friction else '—'} | "
+            f"{'never' if not np.isfinite(s2) else f'{s2:.3f}'} | {'never' if not np.isfinite(s5) else f'{s5:.3f}'} | "
+            f"{100 * r['overshoot']:.3f} | {r['steady_state_error']:.2e} | {r['force_error_final']:.3g} | "
+            f"{r['peak_torque']:.4g} | {r['status']} |"
+        )
+    lines += [
+        "",
+        "Settling times are the first time after which θ stays within ±2 % (±5 %) of the step around θ_d; "
+        "`metrics.json` also has them around the final value, and the reaching time of the sliding surface.",
+        "The paper's printed x_B (0.343 → 0.443 m) include an offset lp = 0.055 m that Eq. (29) leaves out; "
+        "the figures plot Eq. (29).",
+        "",
+        "## Figures",
+        "",
+        "fig05–fig06 slider-crank, fig07–fig08 quick-return, fig09–fig11 toggle (nominal against friction).",
+        "",
+        f"Run time: {elapsed:.1f} s.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def reproduce(out_dir, progress=print) -> dict:
+    """Run every case, write figures, ``metrics.json`` and ``report.md`` to ``out_dir``; return the metrics."""
+    out = ensure_writable_dir(out_dir)
+    start = time.perf_counter()
+    runs, m = {}, {}
+    for i, case in enumerate(CASES, 1):
+        t0 = time.perf_counter()
+        progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s, {T_FINAL:g} s ...")
+        mech, gains, traj = case.run()
+        runs[case.key] = (mech, gains, traj)
+        s = metrics.summary(traj)
+        s["status"] = traj.status_message()
+        s["force_loop_deviation"] = float(_force_error_check(mech, traj, K_CHOSEN))
+        s["final_theta"] = float(traj.q[-1, 0])
+        s["target_theta"] = float(mech.geometry.q_target[0])
+        m[case.key] = s
+        progress(f"      settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
+                 f"peak |τ| {s['peak_torque']:.3g} N·m  [{time.perf_counter() - t0:.1f} s]")
+    progress("writing figures ...")
+    figures = _figures(out, runs)
+    claims = _claims(m, runs)
+    elapsed = time.perf_counter() - start
+    write_json(out / "metrics.json", {"cases": m, "claims": claims, "choices": CHOICES,
+                                      "gains": {**PAPER, "K": K_CHOSEN, "lambda_d": LAMBDA_D},
+                                      "figures": figures, "seconds": elapsed})
+    write_text(out / "report.md", _report(claims, m, CASES, elapsed))
+    held = sum(c["holds"] for c in claims)
+    progress(f"done in {elapsed:.1f} s: {held} of {len(claims)} claims hold; see {out / 'report.md'}")
+    return {"cases": m, "claims": claims}

@@ -1,0 +1,94 @@
+"""The command line: outputs, one-line errors with exit status 2, failures with exit status 1."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxmech.cli import main
+
+
+def run_cli(*args, tmp_path=None):
+    """Run the CLI in a subprocess (as a user would), returning (rc, stdout, stderr)."""
+    env_cache = {"JAXMECH_CACHE_DIR": str(tmp_path / "cache")} if tmp_path else {}
+    import os
+
+    p = subprocess.run([sys.executable, "-m", "jaxmech.cli", *args], capture_output=True, text=True,
+                       env={**os.environ, **env_cache}, timeout=600)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_simulate_writes_npz_json_png(tmp_path):
+    out = tmp_path / "run"
+    rc = main(["simulate", "slider_crank", "--t-final", "0.5", "--out", str(out)])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["numerics"]["dt"] == 1e-3
+    data = np.load(out / "trajectory.npz")
+    assert data["q"].shape == (101, 1) and data["tau"].shape == (101, 1)
+    assert (out / "response.png").stat().st_size > 10_000
+    assert not list(out.glob(".*tmp"))  # no temporary files left
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["simulate", "slider_crank", "--dt", "-1"], "--dt=-1.0 must be > 0"),
+        (["simulate", "slider_crank", "--param", "mass=3"], "unknown parameter 'mass'"),
+        (["simulate", "quick_return", "--param", "D=0.3"], "D=0.3 must exceed R=0.5"),
+        (["simulate", "slider_crank", "--eps", "0"], "eps=0.0 must be > 0"),
+        (["simulate", "slider_crank", "--t-final", "0"], "t_final=0.0 must be > 0"),
+        (["simulate", "crank"], "invalid choice: 'crank'"),
+        (["simulate", "four_bar", "--friction", "0.3"], "four_bar has no sliders"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(args, needle, tmp_path):
+    rc, out, err = run_cli(*args, "--out", str(tmp_path / "o"), tmp_path=tmp_path)
+    assert rc == 2
+    assert "Traceback" not in err
+    error_lines = [line for line in err.splitlines() if line.startswith("jaxmech: error:")]
+    assert len(error_lines) == 1 and needle in error_lines[0], err
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_failed_simulation_exits_1_and_keeps_data(tmp_path):
+    out = tmp_path / "fail"
+    rc = main(["simulate", "slider_crank", "--param", "r=0.22", "--param", "l=0.21", "--q0", "0.5", "--target", "1.6",
+               "--out", str(out)])
+    assert rc == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"].startswith("non-finite at t =") or summary["status"].startswith("singular at t =")
+    assert np.isfinite(np.load(out / "trajectory.npz")["q"][0]).all()
+
+
+def test_models_prints_every_mechanism(capsys):
+    assert main(["models"]) == 0
+    text = capsys.readouterr().out
+    for name in ("slider_crank", "quick_return", "toggle", "four_bar"):
+        assert f"== {name}" in text
+    assert "5.788" in text  # slider-crank λ at rest (paper formulation)
+
+
+def test_help_explains_units():
+    rc, out, _ = run_cli("simulate", "--help")
+    assert rc == 0
+    for text in ("[1/s]", "[rad]", "[s]", "[N]", "--friction", "--formulation"):
+        assert text in out
+
+
+def test_reproduce_writes_figures_metrics_and_report(tmp_path):
+    out = tmp_path / "rep"
+    rc, _, err = run_cli("reproduce", "--out", str(out), tmp_path=tmp_path)
+    assert rc == 0, err
+    assert "[5/5]" in err  # progress
+    for k in (5, 6, 7, 8, 9, 10, 11):
+        assert list(out.glob(f"fig{k:02d}_*.png")), k
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["cases"]) == {"slider_crank", "slider_crank_thin_layer", "quick_return", "toggle", "toggle_friction"}
+    assert all(c["status"] == "ok" for c in metrics["cases"].values())
+    report = (out / "report.md").read_text()
+    assert "| claim | measured | criterion | holds |" in report
+    assert len([c for c in metrics["claims"]]) >= 8
+    assert metrics["seconds"] < 120

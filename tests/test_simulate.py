@@ -1,0 +1,170 @@
+"""simulate(): compilation once per configuration, vmap, decimation, status, integrators, signs."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmech as jm
+from jaxmech.engine import Mechanism
+from jaxmech.simulate import _rollout
+
+SC = jm.mechanism("slider_crank")
+GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
+REF = jm.setpoint(5.76, 15.0)
+
+
+def test_jit_traces_once_for_new_numbers():
+    jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.2, 1e-3)
+    before = _rollout._cache_size()
+    for k, m2 in enumerate((1.0, 1.3, 1.6)):
+        jm.simulate(SC, jm.Gains(Lambda=4.0 + k, K=10.0 * k, eps=0.02 + k), jm.setpoint(5.5 + 0.1 * k, 10.0 + k),
+                    [4.712 + 0.01 * k], [0.1 * k], 0.2, 1e-3, params={"m2": m2})
+    assert _rollout._cache_size() == before
+    jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.3, 1e-3)  # a new horizon is a new static configuration
+    assert _rollout._cache_size() == before + 1
+
+
+def test_vmap_over_params_gains_states_and_references():
+    masses = jnp.array([1.0, 1.18, 1.5])
+    lams = jnp.array([4.0, 5.0, 6.0])
+    q0s = jnp.array([[4.70], [4.712], [4.72]])
+    targets = jnp.array([5.6, 5.76, 5.9])
+
+    def run(m2, lam, q0, target):
+        return jm.simulate(SC, jm.Gains(Lambda=lam, K=20.0, eps=0.05), jm.setpoint(target, 15.0), q0, jnp.zeros(1),
+                           0.3, 1e-3, params={**SC.params, "m2": m2}, save_every=10)
+
+    batch = jax.vmap(run)(masses, lams, q0s, targets)
+    assert batch.q.shape == (3, 31, 1)
+    single = run(masses[2], lams[2], q0s[2], targets[2])
+    np.testing.assert_allclose(batch.q[2], single.q, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(batch.lam[2], single.lam, rtol=0, atol=1e-10)
+
+
+def test_save_every_decimates_the_same_run():
+    full = jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.5, 1e-3)
+    every = jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.5, 1e-3, save_every=25)
+    assert full.t.shape == (501,) and every.t.shape == (21,)
+    np.testing.assert_allclose(every.q, full.q[::25], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(every.t, full.t[::25], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(every.tau, full.tau[::25], rtol=0, atol=1e-10)
+
+
+def test_trajectory_fields_are_consistent():
+    tr = jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.2, 1e-3, save_every=20)
+    for k in range(len(tr.t)):
+        L = jm.velocity_map(SC, tr.q[k])
+        np.testing.assert_allclose(tr.tau[k], L.T @ tr.U[k], atol=1e-12)
+        Phi = jm.constraint_jacobian(SC, tr.Q[k])
+        np.testing.assert_allclose(tr.f[k], -Phi.T @ tr.lam[k], atol=1e-12)
+        np.testing.assert_allclose(tr.x[k], jm.slider_positions(SC, tr.Q[k]), atol=1e-15)
+        np.testing.assert_allclose(tr.s1[k], tr.qd[k] + 5.0 * (tr.q[k] - 5.76), atol=1e-12)
+    # λ follows λ_d = 15 with error λ_m/(1+K): small
+    assert abs(float(tr.lam[-1, 0]) - 15.0) < 0.5
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "heun", "euler", "semi_implicit_euler"])
+def test_integrators_converge_at_their_order(integrator):
+    """With smooth (tanh) switching and a wide layer (ε = 5): sat's kinks, and the stiff
+    inside of a thin layer (rate |LᵀY1|²/(εA)), would hide the asymptotic order."""
+    order = jm.integrators.ORDER[integrator]
+    gains = jm.Gains(Lambda=5.0, K=20.0, eps=5.0)
+    ref = jm.simulate(SC, gains, REF, [4.712], [0.0], 0.4, 1e-5, save_every=400, switching="tanh")
+    errs = []
+    for dt in (4e-3, 2e-3):
+        tr = jm.simulate(SC, gains, REF, [4.712], [0.0], 0.4, dt, integrator=integrator, save_every=round(4e-3 / dt),
+                         switching="tanh")
+        errs.append(float(jnp.abs(tr.q[:, 0] - ref.q[:, 0]).max()))
+    rate = np.log2(errs[0] / errs[1])
+    assert rate > order - 0.6, (errs, rate)
+
+
+def test_literal_printed_signs_diverge():
+    """DESIGN.md §1: the paper's M, N_C, N_G carry a leading minus; used literally (in plant
+    and controller alike) the loop runs away: |θ̇| passes 200 rad/s within about 0.11 s.
+    That is why jaxmech uses physical signs (M positive definite)."""
+    p = dict(SC.params)
+    literal = Mechanism(SC.geometry, "paper", {**p, "m1": -p["m1"], "m2": -p["m2"], "mB": -p["mB"]})
+    M = jm.mass_matrix(literal, jm.full_coordinates(literal, jnp.array([4.712])))
+    np.testing.assert_allclose(M, -jm.mass_matrix(SC, jm.full_coordinates(SC, jnp.array([4.712]))))
+    tr = jm.simulate(literal, GAINS, REF, [4.712], [0.0], 0.2, 1e-4, save_every=10)
+    fast = np.asarray(jnp.abs(tr.qd[:, 0]) > 200.0) | ~np.asarray(tr.valid)
+    assert fast.any()
+    assert float(tr.t[np.argmax(fast)]) <= 0.12
+    physical = jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.2, 1e-4, save_every=10)
+    assert float(jnp.abs(physical.qd).max()) < 20.0
+
+
+def test_singular_run_stops_and_reports():
+    mech = jm.mechanism("slider_crank", r=0.22, l=0.21)  # r > l: the rod cannot follow past θ = 1.27 rad
+    tr = jm.simulate(mech, jm.Gains(Lambda=5.0, K=0.0, eps=0.05), jm.setpoint(1.6, 0.0), [0.5], [0.0], 2.0, 1e-3)
+    assert jm.STATUS_NAMES[int(tr.status)] in ("singular", "non-finite")
+    assert 0 < float(tr.t_status) < 2.0
+    assert "at t =" in tr.status_message()
+    good = np.asarray(tr.valid)
+    assert good[0] and not good[-1]
+    assert np.all(np.isfinite(np.asarray(tr.q)[good]))
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(dt=0.0), "dt=0.0 must be > 0"),
+        (dict(dt=-1e-3), "dt=-0.001 must be > 0"),
+        (dict(t_final=0.0), "t_final=0.0 must be > 0"),
+        (dict(t_final=1e5, dt=1e-4), "exceeds the limit"),
+        (dict(t_final=0.1005), "whole number of steps"),
+        (dict(gains=jm.Gains(eps=0.0)), "eps=0.0 must be > 0"),
+        (dict(gains=jm.Gains(Lambda=float("nan"))), "Lambda=nan is not finite"),
+        (dict(gains=jm.Gains(K=-1.0)), "K=-1.0 must be non-negative"),
+        (dict(switching="smooth"), "unknown switching 'smooth'"),
+        (dict(regressor="exact"), "unknown regressor 'exact'"),
+        (dict(integrator="rk45"), "unknown integrator 'rk45'"),
+        (dict(q0=[1.0, 2.0]), "must have length 1"),
+    ],
+)
+def test_bad_simulation_input(kwargs, match):
+    args = dict(gains=GAINS, reference=REF, q0=[4.712], qd0=[0.0], t_final=0.1, dt=1e-3)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        jm.simulate(SC, args.pop("gains"), args.pop("reference"), args.pop("q0"), args.pop("qd0"), **args)
+
+
+def test_cannot_assemble_initial_angle():
+    mech = jm.mechanism("slider_crank", r=0.4, l=0.305)
+    with pytest.raises(ValueError, match="cannot assemble at theta=1.5"):
+        jm.simulate(mech, GAINS, REF, [1.5], [0.0], 0.1, 1e-3)
+
+
+def test_eps_zero_is_fine_with_sign_switching():
+    tr = jm.simulate(SC, jm.Gains(eps=0.0), REF, [4.712], [0.0], 0.1, 1e-3, switching="sign")
+    assert tr.status_message() == "ok"
+
+
+def test_stiff_step_warns_with_a_suggestion():
+    toggle = jm.mechanism("toggle")
+    with pytest.warns(UserWarning, match=r"use dt <= 0.0002"):
+        jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-4)
+
+
+def test_references_quintic_and_periodic():
+    q = jm.reference.evaluate(jm.quintic(4.712, 5.76, 0.5), 0.25)
+    np.testing.assert_allclose(q[0], 0.5 * (4.712 + 5.76))
+    end = jm.reference.evaluate(jm.quintic(4.712, 5.76, 0.5), 0.7)
+    np.testing.assert_allclose(end[0], 5.76)
+    assert float(end[1][0]) == 0.0 and float(end[2][0]) == 0.0
+    # derivatives consistent with finite differences
+    for ref in (jm.quintic(4.712, 5.76, 0.5), jm.periodic(5.0, 0.3, 0.8, lambda_d=15.0, lambda_amplitude=2.0)):
+        t, h = 0.3, 1e-6
+        qd_fd = (jm.reference.evaluate(ref, t + h)[0] - jm.reference.evaluate(ref, t - h)[0]) / (2 * h)
+        qdd_fd = (jm.reference.evaluate(ref, t + h)[1] - jm.reference.evaluate(ref, t - h)[1]) / (2 * h)
+        np.testing.assert_allclose(jm.reference.evaluate(ref, t)[1], qd_fd, rtol=1e-7)
+        np.testing.assert_allclose(jm.reference.evaluate(ref, t)[2], qdd_fd, rtol=1e-6)
+    tr = jm.simulate(SC, GAINS, jm.quintic(4.712, 5.76, 0.5, lambda_d=15.0), [4.712], [0.0], 1.0, 1e-3, save_every=10)
+    assert float(jnp.abs(tr.q[:, 0] - tr.q_d[:, 0]).max()) < 0.05
