@@ -37,3 +37,4 @@ from .integrators import INTEGRATORS
 from .reference import Reference, periodic, quintic, setpoint
 from .simulate import MAX_STEPS, STATUS_NAMES, Trajectory, simulate
 from . import integrators, metrics, reference  # noqa: E402  (submodules as namespaces: jm.metrics.settling_time)
+from .montecarlo import MonteCarloResult, Spread, monte_carlo  # noqa: E402

@@ -15,11 +15,16 @@ from pathlib import Path
 EPILOG_UNITS = "Units: SI throughout — angles in rad, times in s, forces in N, torques in N·m, lengths in m, masses in kg."
 
 
-def _setup_jax() -> None:
-    """float64 and a persistent compilation cache, at the CLI's entry point only."""
+def _setup_jax(devices: int | None = None) -> None:
+    """float64, host devices and a persistent compilation cache, at the CLI's entry point only."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if devices:
+        try:
+            jax.config.update("jax_num_cpu_devices", int(devices))
+        except RuntimeError:  # a backend is already up (e.g. main() called twice in one process)
+            pass
     cache = os.environ.get("JAXMECH_CACHE_DIR", str(Path.home() / ".cache" / "jaxmech" / "xla"))
     if cache:
         try:
@@ -112,6 +117,37 @@ def build_parser() -> argparse.ArgumentParser:
                      help="fixed-step integrator (default rk4)")
     num.add_argument("--save-dt", type=float, default=0.005, help="output sample interval [s] (default 0.005)")
     num.add_argument("--out", default=None, help="output folder (default ./out/simulate-MECH)")
+
+    mc = sub.add_parser("montecarlo", help="robustness study: simulate N plants drawn from parameter spreads",
+                        description="Draw N plants (relative spreads on named parameters, a friction range, "
+                                    "initial-angle and load perturbations), simulate each under the nominal controller, "
+                                    "and write samples.npz (per-sample parameters, metrics, status), summary.json "
+                                    "(statistics, failures) and PNGs (θ envelope, histograms, settling-time scatter). "
+                                    "Finished chunks are saved to OUT/chunks as they complete; rerunning the same "
+                                    "command resumes from them.", epilog=EPILOG_UNITS)
+    mc.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
+    mc.add_argument("--n", type=int, default=1000, help="number of samples (default 1000)")
+    mc.add_argument("--spread", default="", metavar="NAME=R,...",
+                    help="relative spreads, e.g. m2=0.2,mB=0.2 for ±20 %% (uniform) or σ = 20 %% (normal)")
+    mc.add_argument("--distribution", choices=["uniform", "normal"], default="uniform",
+                    help="shape of the relative spreads (default uniform); normal draws that make a positive "
+                         "parameter ≤ 0 are rejected and redrawn, and counted in summary.json")
+    mc.add_argument("--friction", default=None, metavar="LO:HI", help="Coulomb μ range on every slider, e.g. 0:0.5")
+    mc.add_argument("--slider-force", default=None, metavar="LO:HI", help="range of a known load on every slider [N]")
+    mc.add_argument("--q0-spread", type=float, default=0.0, help="± perturbation of the initial angle [rad]")
+    mc.add_argument("--seed", type=int, default=0, help="random seed (the same seed gives the same samples on any "
+                                                           "number of devices and chunk size)")
+    mc.add_argument("--Lambda", type=float, default=5.0, help="Λ [1/s] (default 5)")
+    mc.add_argument("--K", type=float, default=20.0, help="K [-] (default 20)")
+    mc.add_argument("--eps", type=float, default=0.05, help="ε [units of s1ᵀLᵀY1] (default 0.05)")
+    mc.add_argument("--lambda-d", type=float, default=15.0, help="λ_d [N] (default 15)")
+    mc.add_argument("--t-final", type=float, default=2.0, help="horizon [s] (default 2)")
+    mc.add_argument("--dt", type=float, default=None, help="fixed RK4 step [s] (default: as for simulate)")
+    mc.add_argument("--chunk", type=int, default=None, help="samples per chunk (default: from --memory-mb)")
+    mc.add_argument("--memory-mb", type=float, default=256.0, help="memory budget per chunk [MiB] (default 256)")
+    mc.add_argument("--devices", type=int, default=None,
+                    help="host CPU devices to shard over (default: one per core); ignored on GPU/TPU")
+    mc.add_argument("--out", default=None, help="output folder (default ./out/montecarlo-MECH)")
 
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
                    description="Print, for each mechanism, its parameters, Q, M, A = LᵀML, L, N_G and λ at rest at the "
@@ -219,6 +255,67 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _range(text, what):
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--{what} {text!r} must look like LO:HI, e.g. 0:0.5") from None
+    return lo, hi
+
+
+def _spreads(text):
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        if "=" not in item:
+            raise ValueError(f"--spread item {item!r} must look like NAME=R, e.g. m2=0.2")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise ValueError(f"--spread item {item!r}: {v!r} is not a number") from None
+    return out
+
+
+def _cmd_montecarlo(args) -> int:
+    import jax
+    import numpy as np
+
+    from ._files import ensure_writable_dir, write_json, write_npz
+    from .control import Gains
+    from .mechanisms import mechanism
+    from .montecarlo import Spread, monte_carlo
+    from .plotting import montecarlo_figures
+    from .reference import setpoint
+    from .simulate import suggested_dt
+
+    mech = mechanism(args.mechanism)
+    spread = Spread(relative=_spreads(args.spread), distribution=args.distribution,
+                    friction=_range(args.friction, "friction") if args.friction else None,
+                    q0=args.q0_spread,
+                    slider_force=_range(args.slider_force, "slider-force") if args.slider_force else None)
+    geo = mech.geometry
+    dt = args.dt if args.dt is not None else suggested_dt(mech, geo.q0, geo.q_target)
+    out = ensure_writable_dir(args.out or Path("out") / f"montecarlo-{mech.name}")
+    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s), dt = {dt:g} s ...", file=sys.stderr)
+    result = monte_carlo(mech, Gains(Lambda=args.Lambda, K=args.K, eps=args.eps), setpoint(geo.q_target, args.lambda_d),
+                         spread, args.n, args.seed, t_final=args.t_final, dt=dt, chunk_size=args.chunk,
+                         memory_mb=args.memory_mb, out_dir=out, progress=True)
+    write_npz(out / "samples.npz", index=result.index, mu=result.mu, q0=result.q0, slider_force=result.slider_force,
+              status=result.status, t_status=result.t_status, rejected=result.rejected, t_envelope=result.t_envelope,
+              theta=result.theta, tau=result.tau, lam=result.lam,
+              **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
+    write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100], "dt": dt,
+                                      "devices": len(jax.devices())})
+    montecarlo_figures(out, result, geo.q_target[0], mech.name)
+    s = result.summary
+    st = s["metrics"]["settling_time_2pct_final"]
+    pt = s["metrics"]["peak_torque"]
+    print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {st['p50']} s, "
+          f"p95 {st['p95']} s; peak |τ| p95 {pt['p95']} N·m")
+    print(f"wrote {out / 'samples.npz'}, {out / 'summary.json'} and PNGs in {out}")
+    return 0 if s["ok"] else 1
+
+
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
@@ -228,10 +325,15 @@ def _cmd_reproduce(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    _setup_jax()
+    if getattr(args, "devices", None) is not None and args.devices < 1:
+        print(f"jaxmech: error: --devices={args.devices} must be >= 1", file=sys.stderr)
+        return 2
+    _setup_jax(devices=getattr(args, "devices", None) or (os.cpu_count() if args.command == "montecarlo" else None))
     warnings.showwarning = _warning_line
     try:
-        return {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "models": _cmd_models}[args.command](args)
+        commands = {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
+                    "models": _cmd_models}
+        return commands[args.command](args)
     except ValueError as exc:
         print(f"jaxmech: error: {exc}", file=sys.stderr)
         return 2

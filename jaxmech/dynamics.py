@@ -19,6 +19,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import _linalg
+
 from .engine import Mechanism, ModelTerms, Params, accelerations, model_terms, resolve_params
 from .loads import Loads, friction_force
 
@@ -109,8 +111,8 @@ def solve_loads(
         C = terms.P @ feedback.Phi_c.T  # = I when controller and plant share the geometry
         D = terms.P @ Jx.T
         lhs = I + K @ C
-        E0 = jnp.linalg.solve(lhs, (I + K) @ feedback.lam_d - K @ lam0)
-        E1 = jnp.linalg.solve(lhs, -K @ D) if ns else jnp.zeros((m, 0), dtype)
+        E0 = _linalg.solve(lhs, (I + K) @ feedback.lam_d - K @ lam0)
+        E1 = _linalg.solve(lhs, -K @ D) if ns else jnp.zeros((m, 0), dtype)
         Phi_c = feedback.Phi_c
     else:
         E0, E1 = jnp.zeros((m,), dtype), jnp.zeros((m, ns), dtype)
@@ -132,7 +134,7 @@ def solve_loads(
         for _ in range(NEWTON_STEPS):
             residual = N - a - B @ friction_force(loads, N, v)
             jac = jnp.eye(ns, dtype=dtype) + B * (mu * jnp.sign(N) * slip)[None, :]
-            N = N - jnp.linalg.solve(jac, residual)
+            N = N - _linalg.solve(jac, residual)
         normal = N
         friction = friction_force(loads, N, v)
     lam_c = E0 + E1 @ friction

@@ -33,6 +33,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import _linalg
+
 Array = jax.Array
 Params = Mapping[str, Any]
 
@@ -274,7 +276,7 @@ def energy(mech: Mechanism, q, qd, params: Params | None = None) -> Array:
 def _velocity_map_Q(mech: Mechanism, Q, p: Params) -> Array:
     m = mech.m
     Phi_Q = constraint_jacobian(mech, Q, p)
-    upper = -jnp.linalg.solve(Phi_Q[:, :m], Phi_Q[:, m:])
+    upper = -_linalg.solve(Phi_Q[:, :m], Phi_Q[:, m:])
     return jnp.concatenate([upper, jnp.eye(mech.dof, dtype=upper.dtype)], axis=0)
 
 
@@ -303,7 +305,7 @@ def reduced_inertia(mech: Mechanism, q, params: Params | None = None) -> Array:
 
 def assembly_margin(Phi_Q: Array, m: int, length_scale) -> Array:
     """``|det Φ_p| / ℓ^m`` with ``ℓ`` the mechanism's largest length: 0 where ``Φ_p`` loses rank (``L`` singular)."""
-    return jnp.abs(jnp.linalg.det(Phi_Q[:, :m])) / length_scale**m
+    return jnp.abs(_linalg.det(Phi_Q[:, :m])) / length_scale**m
 
 
 def length_scale(mech: Mechanism, params: Params | None = None) -> Array:
@@ -359,14 +361,14 @@ def model_terms(mech: Mechanism, q, qd, params: Params | None = None) -> ModelTe
     A = L.T @ M @ L
     bias = Nc @ Qd + NG + M @ (Ld @ qd)
     ML = M @ L
-    projector = jnp.eye(mech.n, dtype=M.dtype) - ML @ jnp.linalg.solve(A, L.T)
-    P = jnp.linalg.solve(Phi_Q @ Phi_Q.T, Phi_Q @ projector)
+    projector = jnp.eye(mech.n, dtype=M.dtype) - ML @ _linalg.solve(A, L.T)
+    P = _linalg.solve(Phi_Q @ Phi_Q.T, Phi_Q @ projector)
     return ModelTerms(Q, Qd, M, L, Ld, Nc, NG, Phi_Q, A, bias, P, assembly_margin(Phi_Q, mech.m, length_scale(mech, p)))
 
 
 def accelerations(terms: ModelTerms, G: Array) -> Array:
     """``q̈ = A⁻¹ Lᵀ (G − bias)`` for a total applied generalised force ``G`` (Eq. 9 reduced)."""
-    return jnp.linalg.solve(terms.A, terms.L.T @ (G - terms.bias))
+    return _linalg.solve(terms.A, terms.L.T @ (G - terms.bias))
 
 
 def multipliers_from(terms: ModelTerms, G: Array) -> Array:
@@ -388,7 +390,7 @@ def newton_dependent(constraint_fn, q, p_guess, params, iterations: int = 30):
 
     def step(p, q_, prm):
         J = jax.jacfwd(residual)(p, q_, prm)
-        return p - jnp.linalg.solve(J.reshape(m, m), residual(p, q_, prm))
+        return p - _linalg.solve(J.reshape(m, m), residual(p, q_, prm))
 
     q_sg = jax.lax.stop_gradient(q)
     prm_sg = jax.lax.stop_gradient(params)

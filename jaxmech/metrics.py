@@ -88,9 +88,9 @@ def reaching_time(traj, tol: float = 1e-2):
     return jnp.where(first == n, jnp.inf, jnp.take_along_axis(traj.t, jnp.minimum(first, n - 1)[..., None], axis=-1)[..., 0])
 
 
-def summary(traj) -> dict:
-    """All metrics of one trajectory as a dict of floats (for JSON reports)."""
-    out = {
+def compute(traj) -> dict:
+    """All metrics as a dict of arrays (works on a batch of trajectories too)."""
+    return {
         "settling_time_2pct": settling_time(traj, 0.02),
         "settling_time_5pct": settling_time(traj, 0.05),
         "settling_time_2pct_final": settling_time(traj, 0.02, "final"),
@@ -103,4 +103,8 @@ def summary(traj) -> dict:
         "torque_variation": torque_variation(traj),
         "reaching_time": reaching_time(traj),
     }
-    return {k: float(v) for k, v in out.items()}
+
+
+def summary(traj) -> dict:
+    """All metrics of one trajectory as a dict of floats (for JSON reports)."""
+    return {k: float(v) for k, v in compute(traj).items()}

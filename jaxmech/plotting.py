@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -63,7 +65,67 @@ def panel_figure(path, title, panels, runs, reference_lines=None, ncols=2):
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     fig.suptitle(title, fontsize=11)
+    _save(fig, path)
+
+
+def montecarlo_figures(out, result, reference_theta: float, title: str) -> list[str]:
+    """Envelope of θ(t), histograms of four metrics, and settling time against the most influential parameter."""
+    out_files = []
+    ok = result.ok
+    t = result.t_envelope
+    fig, ax = plt.subplots(figsize=(7, 4))
+    th = result.theta[ok]
+    if th.size:
+        p5, p50, p95 = (np.percentile(th, p, axis=0) for p in (5, 50, 95))
+        ax.fill_between(t, p5, p95, alpha=0.3, label="p5–p95")
+        ax.plot(t, p50, lw=1.6, label="median")
+    ax.axhline(reference_theta, color="k", ls="--", lw=0.8, label="θ_d")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("θ [rad]")
+    ax.set_title(f"{title}: θ(t) over {int(ok.sum())} samples ({int((~ok).sum())} failed)", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    out_files.append(_save(fig, out / "envelope_theta.png"))
+
+    keys = [("settling_time_2pct_final", "settling time, 2 % band [s]"), ("overshoot", "overshoot [fraction of step]"),
+            ("force_error_final", "final |λ − λ_d| [N]"), ("peak_torque", "peak |τ| [N·m]")]
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6))
+    for ax, (k, label) in zip(axes.flat, keys):
+        v = np.asarray(result.metrics[k])[ok]
+        v = v[np.isfinite(v)]
+        spread = float(np.ptp(v)) if v.size else 0.0
+        bins = 40 if spread > 1e-9 * max(1.0, float(np.abs(v).max(initial=0.0))) else 1
+        ax.hist(v, bins=bins, color="C0", alpha=0.8)
+        ax.set_xlabel(label)
+        ax.set_ylabel("samples")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=11)
+    out_files.append(_save(fig, out / "histograms.png"))
+
+    settle = np.asarray(result.metrics["settling_time_2pct_final"])
+    drivers = {**{k: np.asarray(v) for k, v in result.params.items()}, "mu": np.asarray(result.mu)}
+    good = ok & np.isfinite(settle)
+    best, best_r = None, -1.0
+    for k, v in drivers.items():
+        if good.sum() > 2 and np.std(v[good]) > 0:
+            r = abs(np.corrcoef(v[good], settle[good])[0, 1])
+            if r > best_r:
+                best, best_r = k, r
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if best is not None:
+        ax.scatter(drivers[best][good], settle[good], s=6, alpha=0.6)
+        ax.set_xlabel(f"{best} (|corr| = {best_r:.2f})")
+    ax.set_ylabel("settling time, 2 % band [s]")
+    ax.set_title(f"{title}: settling time against the most influential parameter", fontsize=10)
+    ax.grid(alpha=0.3)
+    out_files.append(_save(fig, out / "scatter_settling.png"))
+    return out_files
+
+
+def _save(fig, path):
+    path = Path(path)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+    return path.name

@@ -16,6 +16,8 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+
+from . import _linalg
 import numpy as np
 
 from . import _precision
@@ -177,7 +179,7 @@ def sliding_rate(mech: Mechanism, q, params=None) -> jax.Array:
     """``max eig(A⁻¹ LᵀL)`` [1/s]: how fast ``−L s1`` (Eq. 15) drives ``s1`` to zero, the stiffest closed-loop mode."""
     p = resolve_params(mech, params)
     L = velocity_map(mech, q, p)
-    return jnp.max(jnp.real(jnp.linalg.eigvals(jnp.linalg.solve(reduced_inertia(mech, q, p), L.T @ L))))
+    return jnp.max(jnp.real(jnp.linalg.eigvals(_linalg.solve(reduced_inertia(mech, q, p), L.T @ L))))
 
 
 def suggested_dt(mech: Mechanism, q_start, q_end, integrator: str = "rk4", params=None) -> float:

@@ -1,0 +1,372 @@
+"""Monte-Carlo robustness studies: vmapped, chunked, sharded over every device.
+
+:func:`monte_carlo` draws ``n`` plants from a :class:`Spread` (relative spreads on named
+parameters, a friction range, initial-angle and load perturbations), simulates each
+under the *nominal* controller model (``controller_params`` = the nominal parameters),
+and returns per-sample metrics, status and summary statistics with percentile envelopes.
+
+Guarantees:
+
+* **Same samples, any layout.**  Sample ``i`` is drawn from ``fold_in(PRNGKey(seed), i)``
+  alone, so the draws and every metric are the same for any chunk size and device count.
+* **Bounded memory.**  Samples run in chunks sized from ``memory_mb``; only metrics and a
+  decimated copy of θ(t), τ(t), λ(t) (for the envelopes) are kept.
+* **Every device.**  Each chunk is split over a 1-D mesh of ``jax.devices()`` with
+  ``jax.shard_map`` (on a CPU host, start with ``jax_num_cpu_devices`` > 1; on several
+  hosts call ``jax.distributed.initialize()`` first — see the README).
+* **Nothing lost.**  A sample that fails (cannot assemble, singular, non-finite) is
+  reported with its parameters and reason; the others are unaffected.  Each finished
+  chunk is written to ``out_dir/chunks/`` as it completes, and a rerun with the same
+  configuration resumes from them.
+
+Positivity: a relative spread on a positive parameter must keep it positive.  Uniform
+spreads must be ``< 1``; a normal draw that comes out ``≤ 0`` is *rejected* and redrawn
+(up to 32 candidates), and the number of rejected draws is counted in the summary.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from . import metrics as _metrics
+from ._files import ensure_writable_dir, write_json, write_npz
+from .control import Gains
+from .engine import Mechanism
+from .loads import Loads
+from .reference import Reference
+from .simulate import simulate
+
+CANDIDATES = 32
+ENVELOPE_POINTS = 201
+REASONS = {0: "ok", 1: "singular", 2: "non-finite", 3: "cannot assemble at q0"}
+
+
+@dataclass(frozen=True)
+class Spread:
+    """What varies between samples.
+
+    Attributes:
+        relative: ``{name: r}`` relative spread per parameter: ``p = p_nom (1 + r u)`` with
+            ``u ~ U(−1, 1)`` (``distribution="uniform"``) or ``u ~ N(0, 1)`` (``"normal"``).
+        distribution: ``"uniform"`` or ``"normal"``.
+        friction: ``(lo, hi)``: Coulomb μ on every slider, uniform in the range; ``None``: none.
+        q0: half-width of a uniform perturbation of the initial angle [rad].
+        slider_force: ``(lo, hi)``: a known load on every slider, uniform [N]; ``None``: none.
+    """
+
+    relative: dict = field(default_factory=dict)
+    distribution: str = "uniform"
+    friction: tuple | None = None
+    q0: float = 0.0
+    slider_force: tuple | None = None
+
+
+def validate_spread(spread: Spread, mech: Mechanism) -> None:
+    """Raise ``ValueError`` for unknown names, negative spreads or ranges that break positivity."""
+    if spread.distribution not in ("uniform", "normal"):
+        raise ValueError(f"unknown distribution {spread.distribution!r}: choose 'uniform' or 'normal'")
+    for name, r in spread.relative.items():
+        if name not in mech.params:
+            raise ValueError(f"unknown parameter {name!r} in the spread for {mech.name}: known are {', '.join(mech.params)}")
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0):
+            raise ValueError(f"spread {name}={r} must be a non-negative number (a relative spread, 0.2 = ±20 %)")
+        if spread.distribution == "uniform" and r >= 1 and float(mech.params[name]) > 0:
+            raise ValueError(f"spread {name}={r} with a uniform distribution can make {name} non-positive: it must be < 1")
+    for what, rng in (("friction", spread.friction), ("slider_force", spread.slider_force)):
+        if rng is not None:
+            lo, hi = rng
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"{what} range {lo}:{hi} must have lo <= hi")
+            if what == "friction" and lo < 0:
+                raise ValueError(f"friction range {lo}:{hi} must be non-negative")
+            if not mech.geometry.sliders:
+                raise ValueError(f"{mech.name} has no sliders: a {what} range does not apply")
+    if not (math.isfinite(spread.q0) and spread.q0 >= 0):
+        raise ValueError(f"q0 spread {spread.q0} must be a non-negative angle [rad]")
+
+
+def draw_samples(mech: Mechanism, spread: Spread, seed: int, indices) -> dict:
+    """The parameters of samples ``indices`` (each from ``fold_in(PRNGKey(seed), i)`` alone)."""
+    base = jax.random.PRNGKey(seed)
+    names = sorted(spread.relative)
+    nominal = mech.params
+
+    def one(i):
+        key = jax.random.fold_in(base, i)
+        out, rejected = {}, jnp.zeros((), jnp.int32)
+        for j, name in enumerate(names):
+            k = jax.random.fold_in(key, j)
+            shape = (CANDIDATES,)
+            u = jax.random.uniform(k, shape, minval=-1.0, maxval=1.0) if spread.distribution == "uniform" else jax.random.normal(k, shape)
+            values = nominal[name] * (1.0 + spread.relative[name] * u)
+            ok = (values > 0) if float(nominal[name]) > 0 else jnp.ones(shape, bool)
+            first = jnp.argmax(ok)
+            out[name] = values[first]
+            rejected = rejected + first
+        extra = jax.random.split(jax.random.fold_in(key, len(names)), 3)
+        mu = (jax.random.uniform(extra[0], (), minval=spread.friction[0], maxval=spread.friction[1])
+              if spread.friction is not None else jnp.zeros(()))
+        dq0 = spread.q0 * jax.random.uniform(extra[1], (mech.dof,), minval=-1.0, maxval=1.0)
+        force = (jax.random.uniform(extra[2], (), minval=spread.slider_force[0], maxval=spread.slider_force[1])
+                 if spread.slider_force is not None else jnp.zeros(()))
+        return {"params": out, "mu": mu, "dq0": dq0, "slider_force": force, "rejected": rejected}
+
+    return jax.vmap(one)(jnp.asarray(indices))
+
+
+@dataclass
+class MonteCarloResult:
+    """Per-sample results (numpy arrays, sample index first) and their summary."""
+
+    index: np.ndarray
+    params: dict
+    mu: np.ndarray
+    q0: np.ndarray
+    slider_force: np.ndarray
+    metrics: dict
+    status: np.ndarray  # 0 ok, 1 singular, 2 non-finite, 3 cannot assemble at q0
+    t_status: np.ndarray
+    rejected: np.ndarray
+    t_envelope: np.ndarray
+    theta: np.ndarray  # decimated θ(t) per sample, (n, ENVELOPE_POINTS)
+    tau: np.ndarray
+    lam: np.ndarray  # (n, ENVELOPE_POINTS, m)
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.status == 0
+
+    def failures(self) -> list[dict]:
+        """One record per failed sample: index, reason, time and its parameters."""
+        out = []
+        for k in np.flatnonzero(~self.ok):
+            out.append({"index": int(self.index[k]), "reason": REASONS[int(self.status[k])],
+                        "t": None if not np.isfinite(self.t_status[k]) else float(self.t_status[k]),
+                        "params": {n: float(v[k]) for n, v in self.params.items()}, "mu": float(self.mu[k])})
+        return out
+
+
+def _statistics(values: np.ndarray) -> dict:
+    v = values[np.isfinite(values)]
+    if v.size == 0:
+        return {"mean": None, "std": None, "p5": None, "p50": None, "p95": None, "max": None, "count": 0,
+                "non_finite": int(values.size)}
+    return {"mean": float(v.mean()), "std": float(v.std()), "p5": float(np.percentile(v, 5)),
+            "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)), "max": float(v.max()),
+            "count": int(v.size), "non_finite": int(values.size - v.size)}
+
+
+def summarize(result: MonteCarloResult) -> dict:
+    """Mean, std, p5/p50/p95/max of each metric over the ok samples; failure and rejection counts."""
+    ok = result.ok
+    stats = {k: _statistics(np.asarray(v)[ok]) for k, v in result.metrics.items()}
+    envelopes = {}
+    for name, arr in (("theta", result.theta), ("tau", result.tau)):
+        good = arr[ok]
+        envelopes[name] = {p: (np.percentile(good, p, axis=0).tolist() if good.size else []) for p in (5, 50, 95)}
+    return {
+        "samples": int(result.status.size),
+        "ok": int(ok.sum()),
+        "failed": int((~ok).sum()),
+        "failures_by_reason": {REASONS[c]: int((result.status == c).sum()) for c in REASONS if c and (result.status == c).any()},
+        "rejected_draws": int(result.rejected.sum()),
+        "metrics": stats,
+        "envelope_percentiles": {"t": result.t_envelope.tolist(), **envelopes},
+    }
+
+
+def _config_hash(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _progress_bar(done, total, rate, stream=sys.stderr):
+    width = 30
+    filled = int(width * done / max(total, 1))
+    eta = (total - done) / rate if rate > 0 else float("inf")
+    eta_s = f"{eta:.0f} s" if math.isfinite(eta) else "?"
+    stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} samples, {rate:.0f} samples/s, ETA {eta_s}  ")
+    if done >= total:
+        stream.write("\n")
+    stream.flush()
+
+
+def _chunk_function(mech, gains, reference, q0, qd0, t_final, dt, save_every, integrator, switching, regressor,
+                    spread, mesh, envelope_stride):
+    nominal = mech.params
+    has_friction = spread.friction is not None
+    has_force = spread.slider_force is not None
+
+    def one(params, mu, dq0, force):
+        p = {**nominal, **params}
+        loads = None
+        if has_friction or has_force:
+            loads = Loads(slider_force=force, coulomb=mu, friction=has_friction)
+        q_start = q0 + dq0
+        traj = simulate(mech, gains, reference, q_start, qd0, t_final, dt, params=p, regressor=regressor,
+                        switching=switching, integrator=integrator, save_every=save_every, loads=loads,
+                        controller_params=nominal)
+        assembles = jnp.asarray(mech.geometry.assembles(q_start, p), bool) & jnp.all(jnp.isfinite(traj.Q[0]))
+        status = jnp.where(assembles, traj.status, 3)
+        t_status = jnp.where(assembles, traj.t_status, 0.0)
+        env = slice(None, None, envelope_stride)
+        return (_metrics.compute(traj), status, t_status, traj.q[env, 0], traj.tau[env, 0], traj.lam[env], q_start)
+
+    batched = jax.vmap(one)
+    if mesh.devices.size > 1:
+        batched = jax.shard_map(batched, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False)
+    return jax.jit(batched)
+
+
+def monte_carlo(
+    mech: Mechanism,
+    gains: Gains,
+    reference: Reference,
+    spread: Spread,
+    n: int,
+    seed: int = 0,
+    *,
+    q0=None,
+    qd0=None,
+    t_final: float = 2.0,
+    dt: float = 1e-3,
+    save_dt: float = 0.005,
+    integrator: str = "rk4",
+    switching: str = "sat",
+    regressor: str = "reference",
+    chunk_size: int | None = None,
+    memory_mb: float = 256.0,
+    out_dir=None,
+    progress: bool = False,
+) -> MonteCarloResult:
+    """Simulate ``n`` plants drawn from ``spread`` under the nominal controller.
+
+    Args:
+        mech: the nominal mechanism (its ``params`` are the controller's model).
+        q0, qd0: nominal initial state (default: the paper's ``q0`` at rest).
+        save_dt: metric resolution [s] (trajectories are sampled this often).
+        chunk_size: samples per chunk (default: from ``memory_mb``), rounded up to a
+            multiple of the device count.
+        out_dir: where finished chunks are saved; a rerun with the same configuration
+            resumes from them (a folder from another study is refused).
+        progress: print a progress bar (samples/s, ETA) to stderr.
+
+    Returns:
+        :class:`MonteCarloResult` (``.summary`` holds the statistics).
+    """
+    if not (isinstance(n, (int, np.integer)) and n > 0):
+        raise ValueError(f"n={n} must be a positive integer")
+    validate_spread(spread, mech)
+    q0 = np.atleast_1d(np.asarray(mech.geometry.q0 if q0 is None else q0, float))
+    qd0 = np.atleast_1d(np.asarray(np.zeros(mech.dof) if qd0 is None else qd0, float))
+    n_steps = round(t_final / dt)
+    save_every = max(1, round(save_dt / dt))
+    while n_steps % save_every:
+        save_every -= 1
+    n_saved = n_steps // save_every + 1
+    envelope_stride = max(1, (n_saved - 1) // (ENVELOPE_POINTS - 1))
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices), ("batch",))
+    n_dev = len(devices)
+    per_sample_bytes = n_saved * (6 * mech.n + 4 * mech.m + 6 + 4 * len(mech.geometry.sliders)) * 8 * 3
+    if chunk_size is None:
+        chunk_size = max(1, min(n, int(memory_mb * 2**20 // per_sample_bytes)))
+    if not (isinstance(chunk_size, (int, np.integer)) and chunk_size > 0):
+        raise ValueError(f"chunk_size={chunk_size} must be a positive integer")
+    padded_chunk = int(math.ceil(chunk_size / n_dev) * n_dev)
+
+    config = {"mechanism": mech.name, "formulation": mech.formulation,
+              "params": {k: float(v) for k, v in mech.params.items()}, "gains": jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), asdict(gains)),
+              "reference": {k: np.asarray(v).tolist() for k, v in asdict(reference).items()},
+              "spread": asdict(spread), "seed": int(seed), "q0": q0.tolist(), "qd0": qd0.tolist(), "t_final": t_final,
+              "dt": dt, "save_every": save_every, "integrator": integrator, "switching": switching,
+              "regressor": regressor, "chunk_size": int(chunk_size)}
+    chunk_dir = None
+    if out_dir is not None:
+        chunk_dir = _prepare_resume(Path(out_dir), config)
+        chunk_size = config["chunk_size"]
+
+    run_chunk = _chunk_function(mech, gains, reference, jnp.asarray(q0), jnp.asarray(qd0), t_final, dt, save_every,
+                                integrator, switching, regressor, spread, mesh, envelope_stride)
+    sharding = NamedSharding(mesh, P("batch"))
+    pieces = []
+    start, done = time.perf_counter(), 0
+    for c, lo in enumerate(range(0, n, chunk_size)):
+        hi = min(n, lo + chunk_size)
+        path = chunk_dir / f"chunk_{c:05d}.npz" if chunk_dir is not None else None
+        if path is not None and path.exists():
+            pieces.append(_load_chunk(path))
+        else:
+            idx = np.arange(lo, hi)
+            padded = np.concatenate([idx, np.full(padded_chunk - idx.size, idx[-1])]) if idx.size < padded_chunk else idx
+            draws = draw_samples(mech, spread, seed, padded)
+            args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
+            if n_dev > 1:
+                args = jax.device_put(args, sharding)
+            mets, status, t_status, theta, tau, lam, q_start = run_chunk(*args)
+            keep = slice(0, idx.size)
+            piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
+                     "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
+                     "status": np.asarray(status)[keep], "t_status": np.asarray(t_status)[keep],
+                     "theta": np.asarray(theta)[keep], "tau": np.asarray(tau)[keep], "lam": np.asarray(lam)[keep]}
+            piece.update({f"param_{k}": np.asarray(v)[keep] for k, v in draws["params"].items()})
+            piece.update({f"metric_{k}": np.asarray(v)[keep] for k, v in mets.items()})
+            if path is not None:
+                write_npz(path, **piece)
+            pieces.append(piece)
+        done = hi
+        if progress:
+            _progress_bar(done, n, done / max(time.perf_counter() - start, 1e-9))
+    merged = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+    t_all = np.arange(n_saved) * save_every * dt
+    result = MonteCarloResult(
+        index=merged["index"], params={k[6:]: v for k, v in merged.items() if k.startswith("param_")}, mu=merged["mu"],
+        q0=merged["q0"], slider_force=merged["slider_force"],
+        metrics={k[7:]: v for k, v in merged.items() if k.startswith("metric_")}, status=merged["status"],
+        t_status=merged["t_status"], rejected=merged["rejected"], t_envelope=t_all[::envelope_stride],
+        theta=merged["theta"], tau=merged["tau"], lam=merged["lam"])
+    result.summary = summarize(result)
+    return result
+
+
+def _prepare_resume(out: Path, config: dict) -> Path:
+    out = ensure_writable_dir(out)
+    chunks = out / "chunks"
+    manifest = out / "manifest.json"
+    if manifest.exists():
+        try:
+            old = json.loads(manifest.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"cannot resume from {str(out)!r}: manifest.json is unreadable ({exc})") from None
+        old_cfg = old.get("config", {})
+        same = {k: v for k, v in old_cfg.items() if k != "chunk_size"} == json.loads(json.dumps(
+            {k: v for k, v in config.items() if k != "chunk_size"}, default=str))
+        if not same or old.get("hash") is None:
+            raise ValueError(f"cannot resume from {str(out)!r}: it holds a different study (other mechanism, spread, "
+                             "seed, gains or numerics); use another --out")
+        config["chunk_size"] = int(old_cfg["chunk_size"])
+    else:
+        write_json(manifest, {"hash": _config_hash(config), "config": json.loads(json.dumps(config, default=str))})
+    chunks.mkdir(exist_ok=True)
+    return chunks
+
+
+def _load_chunk(path: Path) -> dict:
+    try:
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"cannot resume: chunk file {str(path)!r} is unreadable ({exc}); delete it to recompute") from None
+

@@ -1,0 +1,158 @@
+"""Monte-Carlo studies: determinism over chunks and devices, failure isolation, resume, statistics."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import jaxmech as jm
+
+MECH = jm.mechanism("slider_crank")
+GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
+REF = jm.setpoint(5.76, 15.0)
+SPREAD = jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5), q0=0.01)
+KW = dict(t_final=0.6, dt=1e-3, save_dt=0.01)
+
+
+def _same(a, b):
+    for k in a.metrics:
+        np.testing.assert_allclose(a.metrics[k], b.metrics[k], rtol=0, atol=1e-12, equal_nan=True)
+    for k in a.params:
+        np.testing.assert_array_equal(a.params[k], b.params[k])
+    np.testing.assert_array_equal(a.mu, b.mu)
+    np.testing.assert_array_equal(a.status, b.status)
+    np.testing.assert_allclose(a.theta, b.theta, rtol=0, atol=1e-12)
+
+
+def test_same_samples_for_any_chunk_size():
+    whole = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, **KW)
+    pieces = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=5, **KW)
+    _same(whole, pieces)
+    assert whole.summary["ok"] == 12
+    other = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=4, chunk_size=12, **KW)
+    assert not np.array_equal(other.params["m2"], whole.params["m2"])
+
+
+def test_same_samples_on_two_devices(tmp_path):
+    """Run the same study with two host devices in a subprocess (the device count is fixed at start-up)."""
+    script = textwrap.dedent(f"""
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_num_cpu_devices", 2)
+        import numpy as np, jaxmech as jm
+        assert len(jax.devices()) == 2
+        r = jm.monte_carlo(jm.mechanism("slider_crank"), jm.Gains(Lambda=5.0, K=20.0, eps=0.05), jm.setpoint(5.76, 15.0),
+                           jm.Spread(relative={{"m2": 0.2, "mB": 0.2}}, friction=(0.0, 0.5), q0=0.01), 12, seed=3,
+                           chunk_size=7, t_final=0.6, dt=1e-3, save_dt=0.01)
+        np.savez({str(tmp_path / 'two.npz')!r}, theta=r.theta, m2=r.params["m2"], status=r.status,
+                 **{{"metric_" + k: v for k, v in r.metrics.items()}})
+    """)
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=600, env={**os.environ})
+    two = np.load(tmp_path / "two.npz")
+    one = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, **KW)
+    np.testing.assert_array_equal(two["m2"], one.params["m2"])
+    np.testing.assert_array_equal(two["status"], one.status)
+    np.testing.assert_allclose(two["theta"], one.theta, rtol=0, atol=1e-12)
+    for k, v in one.metrics.items():
+        np.testing.assert_allclose(two["metric_" + k], v, rtol=0, atol=1e-12, equal_nan=True)
+
+
+def test_failures_are_isolated_and_reported():
+    """Rod lengths ±80 %: some rods are shorter than the crank and cannot assemble at θ = 4.712."""
+    spread = jm.Spread(relative={"l": 0.8})
+    res = jm.monte_carlo(MECH, GAINS, REF, spread, 24, seed=0, chunk_size=10, **KW)
+    bad = ~res.ok
+    assert 0 < bad.sum() < 24
+    assert np.all(res.params["l"][bad & (res.status == 3)] < MECH.params["r"])  # the reason is the geometry
+    failures = res.failures()
+    assert {f["reason"] for f in failures} <= {"cannot assemble at q0", "singular", "non-finite"}
+    assert all("l" in f["params"] for f in failures)
+    # the good samples are exactly what they are alone
+    good = np.flatnonzero(res.ok)[:3]
+    for k in good:
+        alone = jm.simulate(MECH, GAINS, REF, res.q0[k], [0.0], 0.6, 1e-3, params={"l": float(res.params["l"][k])},
+                            save_every=10, controller_params=MECH.params)
+        np.testing.assert_allclose(res.metrics["steady_state_error"][k], jm.metrics.steady_state_error(alone), atol=1e-12)
+    assert res.summary["failed"] == int(bad.sum())
+    assert res.summary["metrics"]["peak_torque"]["count"] == int(res.ok.sum())
+
+
+def test_resume_after_interruption(tmp_path):
+    out = tmp_path / "study"
+    full = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=1, chunk_size=4, out_dir=out, **KW)
+    chunks = sorted((out / "chunks").glob("chunk_*.npz"))
+    assert len(chunks) == 4
+    chunks[-1].unlink()  # as if the run had been killed during the last chunk
+    chunks[1].unlink()
+    kept = chunks[0].stat().st_mtime_ns
+    resumed = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=1, chunk_size=4, out_dir=out, **KW)
+    _same(full, resumed)
+    assert chunks[0].stat().st_mtime_ns == kept  # finished chunks were read, not recomputed
+    with pytest.raises(ValueError, match="holds a different study"):
+        jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=2, chunk_size=4, out_dir=out, **KW)
+    (out / "manifest.json").write_text("{not json")
+    with pytest.raises(ValueError, match="manifest.json is unreadable"):
+        jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=1, chunk_size=4, out_dir=out, **KW)
+
+
+def test_statistics_match_numpy():
+    res = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 20, seed=5, **KW)
+    for k in ("overshoot", "settling_time_5pct_final", "force_error_final", "peak_torque"):
+        v = res.metrics[k][res.ok]
+        v = v[np.isfinite(v)]
+        s = res.summary["metrics"][k]
+        assert s["mean"] == pytest.approx(np.mean(v), abs=1e-15)
+        assert s["std"] == pytest.approx(np.std(v), abs=1e-15)
+        for p in (5, 50, 95):
+            assert s[f"p{p}"] == pytest.approx(np.percentile(v, p), abs=1e-15)
+        assert s["max"] == pytest.approx(np.max(v), abs=1e-15)
+    env = res.summary["envelope_percentiles"]
+    np.testing.assert_allclose(env["theta"][95], np.percentile(res.theta[res.ok], 95, axis=0))
+    lo, hi = SPREAD.friction
+    assert np.all((res.mu >= lo) & (res.mu <= hi))
+    assert np.all(np.abs(res.params["m2"] / MECH.params["m2"] - 1) <= 0.2)
+
+
+def test_normal_spread_rejects_non_positive_draws():
+    spread = jm.Spread(relative={"m2": 0.6}, distribution="normal")  # σ = 60 %: P(m2 <= 0) ≈ 5 %
+    res = jm.monte_carlo(MECH, GAINS, REF, spread, 64, seed=2, t_final=0.1, dt=1e-3, save_dt=0.01)
+    assert np.all(res.params["m2"] > 0)
+    assert res.summary["rejected_draws"] == int(res.rejected.sum()) > 0
+
+
+@pytest.mark.parametrize(
+    "spread,n,match",
+    [
+        (jm.Spread(relative={"mass": 0.2}), 4, "unknown parameter 'mass'"),
+        (jm.Spread(relative={"m2": -0.1}), 4, "spread m2=-0.1 must be a non-negative number"),
+        (jm.Spread(relative={"m2": 1.2}), 4, "can make m2 non-positive"),
+        (jm.Spread(friction=(0.5, 0.1)), 4, "lo <= hi"),
+        (jm.Spread(friction=(-0.1, 0.1)), 4, "must be non-negative"),
+        (jm.Spread(), 0, "n=0 must be a positive integer"),
+        (jm.Spread(distribution="cauchy"), 4, "unknown distribution"),
+    ],
+)
+def test_bad_spreads(spread, n, match):
+    with pytest.raises(ValueError, match=match):
+        jm.monte_carlo(MECH, GAINS, REF, spread, n, **KW)
+
+
+def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path):
+    out = tmp_path / "mc"
+    args = [sys.executable, "-m", "jaxmech.cli", "montecarlo", "slider_crank", "--n", "40", "--spread", "m2=0.2,mB=0.2",
+            "--friction", "0:0.5", "--t-final", "0.5", "--chunk", "16", "--out", str(out)]
+    env = {**os.environ, "JAXMECH_CACHE_DIR": str(tmp_path / "cache")}
+    p = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr
+    assert "samples/s" in p.stderr and "ETA" in p.stderr
+    for name in ("samples.npz", "summary.json", "envelope_theta.png", "histograms.png", "scatter_settling.png"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples"] == 40 and summary["devices"] >= 1
+    bad = subprocess.run(args[:-4] + ["--spread", "m2=-1", "--out", str(tmp_path / "x")], capture_output=True,
+                         text=True, timeout=600, env=env)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "jaxmech: error:" in bad.stderr
