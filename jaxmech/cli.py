@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "write the panels of Figures 5-11 as PNG files, metrics.json and report.md (a claims "
                                    "table).  Takes under a minute on 2 cores.", epilog=EPILOG_UNITS)
     r.add_argument("--out", default="reproduce", help="output folder (created if missing; default: ./reproduce)")
+    r.add_argument("--draws", type=int, default=64,
+                   help="Monte-Carlo draws per mechanism for the robustness section (masses ±20 %%, friction 0-0.5); "
+                        "0 skips it, 1000 is the full study (default 64)")
 
     s = sub.add_parser("simulate", help="simulate one mechanism under the SMC and write .npz, .json and a PNG",
                        description="Simulate MECH under the force/motion SMC of the paper (Eq. 15) and write "
@@ -319,7 +322,7 @@ def _cmd_montecarlo(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
-    reproduce(args.out, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    reproduce(args.out, progress=lambda msg: print(msg, file=sys.stderr, flush=True), draws=args.draws)
     return 0
 
 
@@ -328,7 +331,7 @@ def main(argv=None) -> int:
     if getattr(args, "devices", None) is not None and args.devices < 1:
         print(f"jaxmech: error: --devices={args.devices} must be >= 1", file=sys.stderr)
         return 2
-    _setup_jax(devices=getattr(args, "devices", None) or (os.cpu_count() if args.command == "montecarlo" else None))
+    _setup_jax(devices=getattr(args, "devices", None) or (os.cpu_count() if args.command in ("montecarlo", "reproduce") else None))
     warnings.showwarning = _warning_line
     try:
         commands = {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,

@@ -24,7 +24,8 @@ from .control import Gains
 from .dynamics import multipliers
 from .engine import model_terms
 from .loads import Loads
-from .mechanisms import mechanism
+from .mechanisms import PAPER_MECHANISMS, mechanism
+from .montecarlo import Spread, monte_carlo
 from .plotting import panel_figure
 from .reference import setpoint
 from .simulate import simulate
@@ -162,6 +163,41 @@ def _claims(m: dict, runs: dict) -> list[dict]:
     return [dict(claim=c, measured=v, criterion=k, holds=bool(h)) for c, v, k, h in rows]
 
 
+def _robust_claims(robust: dict) -> list[dict]:
+    rows = []
+    for name, r in robust.items():
+        st = r["settling_time_2pct_final"]
+        pt = r["peak_torque"]
+        spread_st = (st["p95"] - st["p5"]) / st["p50"] if st["p50"] else float("inf")
+        spread_pt = (pt["p95"] - pt["p5"]) / pt["p50"] if pt["p50"] else float("inf")
+        rows.append(dict(
+            claim=f"{name}: insensitive to mass (±20 %) and friction (μ ≤ 0.5) variation (§1, §5)",
+            measured=f"{r['ok']}/{r['draws']} settle; settling time (2 %, final value) p5–p95 {st['p5']:.3f}–{st['p95']:.3f} s "
+                     f"(width {100 * spread_st:.0f} % of the median); peak |τ| p5–p95 {pt['p5']:.4g}–{pt['p95']:.4g} N·m",
+            criterion="every draw ok and the p5–p95 width of the settling time and of peak |τ| ≤ 20 % of their medians",
+            holds=bool(r["failed"] == 0 and spread_st <= 0.2 and spread_pt <= 0.2)))
+    return rows
+
+
+def _robust_report(robust: dict, m: dict) -> str:
+    if not robust:
+        return ""
+    lines = ["## Robustness (Monte Carlo)", "",
+             "Masses ±20 % (uniform, every body), Coulomb friction μ ∈ [0, 0.5] on every slider (unknown to the controller, "
+             "which keeps the nominal model), seed 0. Percentiles over the draws:", "",
+             "| mechanism | draws | failed | dt [s] | settle 2 % (final) p5 / p50 / p95 [s] | overshoot p95 [%] | "
+             "peak |τ| p5 / p50 / p95 [N·m] | final |λ−λ_d| p95 [N] | time [s] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in robust.items():
+        st, pt = r["settling_time_2pct_final"], r["peak_torque"]
+        lines.append(f"| {name} | {r['draws']} | {r['failed']} | {r['dt']:g} | {st['p5']:.3f} / {st['p50']:.3f} / "
+                     f"{st['p95']:.3f} | {100 * r['overshoot']['p95']:.2f} | {pt['p5']:.4g} / {pt['p50']:.4g} / "
+                     f"{pt['p95']:.4g} | {r['force_error_final']['p95']:.3g} | {r['seconds']:.1f} |")
+    lines += ["", "`jaxmech reproduce --draws 1000` runs the full study (1,000 draws per mechanism, several minutes on "
+              "2 cores); the default is 64 draws so that the whole reproduction stays under a minute.", ""]
+    return "\n".join(lines)
+
+
 def _report(claims, m, cases, elapsed) -> str:
     lines = [
         "# jaxmech reproduction of the paper's simulations (Figures 5–11)",
@@ -218,8 +254,36 @@ def _report(claims, m, cases, elapsed) -> str:
     return "\n".join(lines)
 
 
-def reproduce(out_dir, progress=print) -> dict:
-    """Run every case, write figures, ``metrics.json`` and ``report.md`` to ``out_dir``; return the metrics."""
+ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 2e-4, "toggle": 2e-4}
+MASSES = {"slider_crank": ("m1", "m2", "mB"), "quick_return": ("m1", "m2", "m3", "mC"),
+          "toggle": ("m2", "m3", "m5", "mB", "mC")}
+
+
+def _robustness(draws: int, progress) -> dict:
+    """The paper's "insensitive to parametric variation": masses ±20 %, friction μ ∈ [0, 0.5], nominal controller."""
+    out = {}
+    for name in PAPER_MECHANISMS:
+        mech = mechanism(name)
+        spread = Spread(relative={k: 0.2 for k in MASSES[name]}, friction=(0.0, 0.5))
+        progress(f"robustness: {draws} draws of {name} (masses ±20 %, μ ∈ [0, 0.5]), dt = {ROBUST_DT[name]:g} s ...")
+        t0 = time.perf_counter()
+        res = monte_carlo(mech, Gains(K=K_CHOSEN, eps=EPS_CHOSEN, **PAPER), setpoint(mech.geometry.q_target, LAMBDA_D),
+                          spread, draws, seed=0, t_final=T_FINAL, dt=ROBUST_DT[name], save_dt=SAVE_DT)
+        s = res.summary["metrics"]
+        out[name] = {"draws": draws, "ok": res.summary["ok"], "failed": res.summary["failed"], "dt": ROBUST_DT[name],
+                     "settling_time_2pct_final": s["settling_time_2pct_final"], "settling_time_5pct": s["settling_time_5pct"],
+                     "overshoot": s["overshoot"], "peak_torque": s["peak_torque"], "force_error_final": s["force_error_final"],
+                     "seconds": time.perf_counter() - t0}
+    return out
+
+
+def reproduce(out_dir, progress=print, draws: int = 64) -> dict:
+    """Run every case, write figures, ``metrics.json`` and ``report.md`` to ``out_dir``; return the metrics.
+
+    ``draws`` plants per mechanism for the robustness section (0 skips it).
+    """
+    if not (isinstance(draws, int) and draws >= 0):
+        raise ValueError(f"draws={draws} must be a non-negative integer")
     out = ensure_writable_dir(out_dir)
     start = time.perf_counter()
     runs, m = {}, {}
@@ -236,14 +300,15 @@ def reproduce(out_dir, progress=print) -> dict:
         m[case.key] = s
         progress(f"      settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
                  f"peak |τ| {s['peak_torque']:.3g} N·m  [{time.perf_counter() - t0:.1f} s]")
+    robust = _robustness(draws, progress) if draws else {}
     progress("writing figures ...")
     figures = _figures(out, runs)
-    claims = _claims(m, runs)
+    claims = _claims(m, runs) + _robust_claims(robust)
     elapsed = time.perf_counter() - start
-    write_json(out / "metrics.json", {"cases": m, "claims": claims, "choices": CHOICES,
+    write_json(out / "metrics.json", {"cases": m, "claims": claims, "choices": CHOICES, "robustness": robust,
                                       "gains": {**PAPER, "K": K_CHOSEN, "lambda_d": LAMBDA_D},
                                       "figures": figures, "seconds": elapsed})
-    write_text(out / "report.md", _report(claims, m, CASES, elapsed))
+    write_text(out / "report.md", _report(claims, m, CASES, elapsed) + _robust_report(robust, m))
     held = sum(c["holds"] for c in claims)
     progress(f"done in {elapsed:.1f} s: {held} of {len(claims)} claims hold; see {out / 'report.md'}")
     return {"cases": m, "claims": claims}

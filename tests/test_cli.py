@@ -80,7 +80,7 @@ def test_help_explains_units():
 
 def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     out = tmp_path / "rep"
-    rc, _, err = run_cli("reproduce", "--out", str(out), tmp_path=tmp_path)
+    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "8", tmp_path=tmp_path)
     assert rc == 0, err
     assert "[5/5]" in err  # progress
     for k in (5, 6, 7, 8, 9, 10, 11):
@@ -90,5 +90,8 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     assert all(c["status"] == "ok" for c in metrics["cases"].values())
     report = (out / "report.md").read_text()
     assert "| claim | measured | criterion | holds |" in report
-    assert len([c for c in metrics["claims"]]) >= 8
+    assert len(metrics["claims"]) >= 13  # ten deterministic claims and one robustness claim per mechanism
+    assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
+    assert all(r["draws"] == 8 for r in metrics["robustness"].values())
+    assert "## Robustness (Monte Carlo)" in report
     assert metrics["seconds"] < 120
