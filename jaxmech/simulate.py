@@ -124,9 +124,10 @@ def _closed_loop(mech, plant_p, ctrl_p, gains, reference, loads, regressor, swit
     return evaluate_all
 
 
-@partial(jax.jit, static_argnames=("regressor", "switching", "integrator", "n_save", "save_every", "shared_model"))
+@partial(jax.jit, static_argnames=("regressor", "switching", "integrator", "n_save", "save_every", "shared_model",
+                                   "checkpoint"))
 def _rollout(mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, dt, *, regressor, switching, integrator,
-             n_save, save_every, shared_model):
+             n_save, save_every, shared_model, checkpoint):
     f_all = _closed_loop(mech, plant_p, ctrl_p, gains, reference, loads, regressor, switching, shared_model)
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
@@ -159,10 +160,12 @@ def _rollout(mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, dt, *, reg
         status = jnp.where(status == OK, new_status, status)
         return (q, qd, k + 1, status, t_status), None
 
+    step_fn = jax.checkpoint(one_step) if checkpoint else one_step
+
     def save_block(carry, index):
         # observe the state at the start of the block, then advance it (except after the last sample)
         obs = observe(carry[2] * dt, carry[0], carry[1])
-        advance = lambda c: jax.lax.scan(one_step, c, None, length=save_every)[0]  # noqa: E731
+        advance = lambda c: jax.lax.scan(step_fn, c, None, length=save_every)[0]  # noqa: E731
         carry = jax.lax.cond(index < n_save - 1, advance, lambda c: c, carry)
         return carry, obs
 
@@ -244,6 +247,7 @@ def simulate(
     save_every: int = 1,
     loads: Loads | None = None,
     controller_params=None,
+    checkpoint: bool = False,
 ) -> Trajectory:
     """Simulate the closed loop ``plant + SMC`` from ``(q0, q̇0)`` for ``t_final`` seconds.
 
@@ -262,6 +266,8 @@ def simulate(
         loads: known slider forces and friction on the plant (:class:`~jaxmech.loads.Loads`).
         controller_params: the controller's model parameters (``None``: the plant's own,
             a perfectly known model).  Monte-Carlo studies pass the nominal ones here.
+        checkpoint: rematerialise each step under reverse-mode differentiation
+            (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -311,6 +317,6 @@ def simulate(
     out, status, t_status = _rollout(
         mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, jnp.asarray(dt, dtype),
         regressor=regressor, switching=switching, integrator=integrator, n_save=n_steps // save_every + 1,
-        save_every=save_every, shared_model=controller_params is None,
+        save_every=save_every, shared_model=controller_params is None, checkpoint=checkpoint,
     )
     return Trajectory(**out, status=status, t_status=t_status, sliders=mech.geometry.sliders)

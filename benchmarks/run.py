@@ -1,0 +1,317 @@
+"""jaxmech benchmarks: ``python benchmarks/run.py [--quick]``.
+
+Prints one table and writes ``benchmarks/results/<date>.json`` and ``benchmarks/results/latest.md``.
+Every timing is a median over repeats after a warm-up (compilation) call, with min and max;
+ratios are measured side by side in this one run.  Two host CPU devices are configured at
+start-up; "1 device" runs on the first alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", 2)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy  # noqa: E402
+from jax.sharding import Mesh, NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import baselines  # noqa: E402
+
+import jaxmech as jm  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 2e-4}
+GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
+
+
+def timed(fn, repeats):
+    """(compile+first-call seconds, median, min, max of the following calls)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times)), float(np.min(times)), float(np.max(times))
+
+
+def batch_runner(mech, steps, dt, devices, dtype=jnp.float64):
+    """A jitted function of a batch of rod/slider masses -> final θ, sharded over ``devices``."""
+    key = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB"}[mech.name]
+    ref = jm.setpoint(mech.geometry.q_target, 15.0)
+    q0 = jnp.asarray(mech.geometry.q0, dtype)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), GAINS)
+    params = {k: jnp.asarray(v, dtype) for k, v in mech.params.items()}
+
+    def one(m):
+        tr = jm.simulate(mech, gains, ref, q0, jnp.zeros(1, dtype), steps * dt, dt, params={**params, key: m},
+                         save_every=steps, controller_params=params)
+        return tr.q[-1, 0]
+
+    f = jax.vmap(one)
+    if len(devices) > 1:
+        mesh = Mesh(np.array(devices), ("b",))
+        f = jax.shard_map(f, mesh=mesh, in_specs=P("b"), out_specs=P("b"), check_vma=False)
+        sharding = NamedSharding(mesh, P("b"))
+    else:
+        sharding = jax.sharding.SingleDeviceSharding(devices[0])
+    f = jax.jit(f)
+    nominal = float(mech.params[key])
+
+    def make(B):
+        masses = jax.device_put(jnp.asarray(np.linspace(0.8, 1.2, B) * nominal, dtype), sharding)
+        return lambda: f(masses)
+
+    return make
+
+
+def forward_throughput(quick, rows):
+    steps = 100 if quick else 200
+    sizes = (1, 64, 1024) if quick else (1, 64, 1024, 16384)
+    dtypes = (jnp.float64,) if quick else (jnp.float64, jnp.float32)
+    devs = jax.devices()
+    for name in ("slider_crank", "quick_return", "toggle"):
+        mech = jm.mechanism(name)
+        for dtype in (dtypes if name == "slider_crank" else dtypes[:1]):
+            for nd in (1, 2):
+                make = batch_runner(mech, steps, DT[name], devs[:nd], dtype)
+                for B in (sizes if name == "slider_crank" else sizes[:3]):
+                    if B < nd or (quick and nd == 2 and B == 1):
+                        continue
+                    first, med, lo, hi = timed(make(B), 3 if B <= 1024 else 1)
+                    rows.append({"bench": "forward", "mechanism": name, "dtype": jnp.dtype(dtype).name, "devices": nd,
+                                 "batch": B, "steps": steps, "dt": DT[name], "median_s": med, "min_s": lo, "max_s": hi,
+                                 "sample_steps_per_s": B * steps / med, "first_call_s": first})
+                    print(f"forward {name:13s} {jnp.dtype(dtype).name} dev={nd} B={B:6d}: "
+                          f"{B * steps / med / 1e6:8.3f} M sample-steps/s", flush=True)
+
+
+def baseline_comparison(quick, rows):
+    """Slider-crank, 2 s at dt = 1 ms, RK4, float64, B = 1024: jaxmech against numpy RK4 and scipy."""
+    B, t_final, dt = (256 if quick else 1024), 2.0, 1e-3
+    steps = round(t_final / dt)
+    mech = jm.mechanism("slider_crank")
+    masses = np.linspace(0.8, 1.2, B) * mech.params["m2"]
+    th0 = np.full(B, 4.712)
+    out = {}
+    for nd in (1, 2):
+        make = batch_runner(mech, steps, dt, jax.devices()[:nd])
+        fn = make(B)
+        theta_jax = np.asarray(fn())
+        first, med, lo, hi = timed(fn, 3)
+        out[f"jaxmech_{nd}dev"] = (med, lo, hi)
+    theta_np = baselines.numpy_rk4(th0, 5.76, 5.0, 0.05, masses, t_final, dt)
+    err_np = float(np.abs(theta_np - theta_jax).max())
+    _, med, lo, hi = timed(lambda: baselines.numpy_rk4(th0, 5.76, 5.0, 0.05, masses, t_final, dt), 1 if quick else 3)
+    out["numpy_rk4"] = (med, lo, hi)
+    n_sc = 8 if quick else 32
+    theta_sc = baselines.scipy_loop(th0[:n_sc], 5.76, 5.0, 0.05, masses[:n_sc], t_final)
+    err_sc = float(np.abs(theta_sc - theta_jax[:n_sc]).max())
+    _, med, lo, hi = timed(lambda: baselines.scipy_loop(th0[:n_sc], 5.76, 5.0, 0.05, masses[:n_sc], t_final), 1)
+    scale = B / n_sc  # the loop is linear in the number of samples
+    out["scipy_solve_ivp_loop"] = (med * scale, lo * scale, hi * scale)
+    for k, (med, lo, hi) in out.items():
+        rows.append({"bench": "baseline", "method": k, "batch": B, "steps": steps, "median_s": med, "min_s": lo, "max_s": hi,
+                     "sample_steps_per_s": B * steps / med,
+                     "max_abs_theta_diff_vs_jaxmech": {"numpy_rk4": err_np, "scipy_solve_ivp_loop": err_sc}.get(k, 0.0),
+                     "note": f"scipy timed on {n_sc} samples, scaled to {B}" if k.startswith("scipy") else ""})
+        print(f"baseline {k:22s}: {B * steps / med / 1e6:8.3f} M sample-steps/s ({med:.3f} s)", flush=True)
+    best = out["jaxmech_2dev"][0]
+    print(f"   jaxmech (2 dev) / numpy RK4: {out['numpy_rk4'][0] / best:.1f}x,  / scipy loop: "
+          f"{out['scipy_solve_ivp_loop'][0] / best:.0f}x  (checked: |Δθ| numpy {err_np:.1e}, scipy {err_sc:.1e} rad)")
+
+
+def gradient_cost(quick, rows):
+    """One gradient of a 3-gain loss (Λ, K, ε) over a batch, relative to one forward rollout."""
+    B, steps, dt = (16 if quick else 256), (200 if quick else 500), 1e-3
+    mech = jm.mechanism("slider_crank")
+    masses = jnp.linspace(0.8, 1.2, B) * mech.params["m2"]
+    ref = jm.setpoint(5.76, 15.0)
+
+    def loss(x, checkpoint=False):
+        gains = jm.Gains(Lambda=x[0], K=x[1], eps=x[2])
+
+        def one(m2):
+            tr = jm.simulate(mech, gains, ref, [4.712], [0.0], steps * dt, dt, params={"m2": m2}, save_every=10,
+                             controller_params=mech.params, checkpoint=checkpoint)
+            e = tr.q[:, 0] - 5.76
+            return jnp.mean(tr.t * e**2) + 1e-3 * jnp.mean((tr.lam - tr.lam_d) ** 2)
+
+        return jnp.mean(jax.vmap(one)(masses))
+
+    x = jnp.array([5.0, 20.0, 0.05])
+    variants = {"forward": jax.jit(loss), "forward_mode_jacfwd": jax.jit(jax.jacfwd(loss)),
+                "reverse_mode": jax.jit(jax.grad(loss)),
+                "reverse_checkpointed": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))}
+    g_ref = None
+    base = None
+    for k, f in variants.items():
+        first, med, lo, hi = timed(lambda: f(x), 3)
+        if k != "forward":
+            g = np.asarray(f(x))
+            g_ref = g if g_ref is None else g_ref
+            agree = float(np.abs(g - g_ref).max() / max(np.abs(g_ref).max(), 1e-300))
+        else:
+            base, agree = med, 0.0
+        rows.append({"bench": "gradient", "variant": k, "batch": B, "steps": steps, "median_s": med, "min_s": lo,
+                     "max_s": hi, "relative_to_forward": med / base, "compile_s": first - med, "rel_diff_vs_jacfwd": agree})
+        print(f"gradient {k:22s}: {med:.3f} s = {med / base:.2f}x forward (compile {first - med:.1f} s)", flush=True)
+
+
+def montecarlo_overhead(quick, rows):
+    """monte_carlo (chunks, statistics) against one plain vmap of simulate on the same batch, 1 and 2 devices."""
+    n = 512 if quick else 10_000
+    t_final, dt = 2.0, 1e-3
+    mech = jm.mechanism("slider_crank")
+    spread = jm.Spread(relative={"m2": 0.2, "mB": 0.2})
+    ref = jm.setpoint(5.76, 15.0)
+    draws = jm.montecarlo.draw_samples(mech, spread, 0, np.arange(n))
+
+    def one(p):
+        return jm.simulate(mech, GAINS, ref, [4.712], [0.0], t_final, dt, params=p, save_every=5,
+                           controller_params=mech.params).q[-1]
+
+    plain_fn = jax.jit(jax.vmap(one))
+
+    def plain():
+        return plain_fn(draws["params"])
+
+    results = {}
+    chunk = min(n, 2048)  # the same chunk shape in the warm-up and the timed run (one compilation)
+    for nd in (1, 2):
+        env = dict(os.environ)
+        code = (f"import jax, time, json; jax.config.update('jax_enable_x64', True); "
+                f"jax.config.update('jax_num_cpu_devices', {nd}); import jaxmech as jm;"
+                f"m=jm.mechanism('slider_crank'); g=jm.Gains(Lambda=5.0,K=20.0,eps=0.05);"
+                f"sp=jm.Spread(relative={{'m2':0.2,'mB':0.2}}); r=jm.setpoint(5.76,15.0);"
+                f"jm.monte_carlo(m,g,r,sp,{n},seed=1,t_final={t_final},dt={dt},chunk_size={chunk});"
+                f"t0=time.perf_counter(); jm.monte_carlo(m,g,r,sp,{n},seed=0,t_final={t_final},dt={dt},chunk_size={chunk}); "
+                f"print(json.dumps(time.perf_counter()-t0))")
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=3600)
+        if p.returncode:
+            raise RuntimeError(p.stderr[-2000:])
+        results[f"monte_carlo_{nd}dev"] = float(p.stdout.strip().splitlines()[-1])
+    with jax.default_device(jax.devices()[0]):
+        _, med, lo, hi = timed(plain, 1)
+    results["plain_vmap_1dev"] = med
+    for k, v in results.items():
+        rows.append({"bench": "montecarlo", "variant": k, "samples": n, "steps": round(t_final / dt), "seconds": v,
+                     "sample_steps_per_s": n * round(t_final / dt) / v})
+        print(f"montecarlo {k:18s}: {v:.2f} s, {n * round(t_final / dt) / v / 1e6:.3f} M sample-steps/s", flush=True)
+    print(f"   machinery overhead (1 dev): {100 * (results['monte_carlo_1dev'] / results['plain_vmap_1dev'] - 1):+.1f} %, "
+          f"2 devices / 1 device: {results['monte_carlo_1dev'] / results['monte_carlo_2dev']:.2f}x")
+
+
+def compile_times(quick, rows):
+    """Cold compile of one simulate configuration, and with the persistent cache warm (fresh processes)."""
+    cache = tempfile.mkdtemp(prefix="jaxmech-bench-cache-")
+    code = ("import time, jax; jax.config.update('jax_enable_x64', True);"
+            f"jax.config.update('jax_compilation_cache_dir', {cache!r});"
+            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0);"
+            "import jaxmech as jm; m=jm.mechanism('slider_crank');"
+            "t0=time.perf_counter(); jm.simulate(m, jm.Gains(), jm.setpoint(5.76, 15.0), [4.712], [0.0], 2.0, 1e-3).q.block_until_ready();"
+            "t1=time.perf_counter(); jm.simulate(m, jm.Gains(), jm.setpoint(5.7, 15.0), [4.712], [0.0], 2.0, 1e-3).q.block_until_ready();"
+            "print(t1-t0, time.perf_counter()-t1)")
+    for label in ("cold", "cache_warm"):
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+        first, second = (float(x) for x in p.stdout.split())
+        rows.append({"bench": "compile", "variant": label, "first_call_s": first, "run_s": second,
+                     "compile_s": first - second})
+        print(f"compile {label:10s}: first call {first:.2f} s, of which compile ~{first - second:.2f} s", flush=True)
+
+
+def horizon_scaling(quick, rows):
+    mech = jm.mechanism("slider_crank")
+    horizons = (1000, 10_000) if quick else (1000, 10_000, 100_000)
+    for steps in horizons:
+        make = batch_runner(mech, steps, 1e-3, jax.devices()[:1])
+        first, med, lo, hi = timed(make(1), 3 if steps <= 10_000 else 1)
+        rows.append({"bench": "horizon", "steps": steps, "batch": 1, "median_s": med, "min_s": lo, "max_s": hi,
+                     "us_per_step": 1e6 * med / steps})
+        print(f"horizon {steps:7d} steps, B=1: {med:.3f} s = {1e6 * med / steps:.1f} µs/step", flush=True)
+
+
+def environment():
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"python": platform.python_version(), "jax": jax.__version__, "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else jax.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "cpu": cpu, "cores": os.cpu_count(),
+            "devices": [str(d) for d in jax.devices()]}
+
+
+def markdown(rows, env, quick):
+    lines = [f"# jaxmech benchmarks ({'quick' if quick else 'full'}, {datetime.date.today()})", "",
+             f"{env['cpu']}, {env['cores']} cores; python {env['python']}, jax {env['jax']}, numpy {env['numpy']}, "
+             f"scipy {env['scipy']}. Median of repeats after compilation (min–max in the JSON).", "",
+             "| benchmark | configuration | median | throughput / ratio |", "|---|---|---|---|"]
+    for r in rows:
+        b = r["bench"]
+        if b == "forward":
+            cfg = f"{r['mechanism']} {r['dtype']} {r['devices']} dev B={r['batch']}"
+            lines.append(f"| forward | {cfg} | {r['median_s']:.4f} s | {r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
+        elif b == "baseline":
+            lines.append(f"| baseline | {r['method']} B={r['batch']} ({r['steps']} steps) | {r['median_s']:.3f} s | "
+                         f"{r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
+        elif b == "gradient":
+            lines.append(f"| gradient | {r['variant']} B={r['batch']} ({r['steps']} steps) | {r['median_s']:.3f} s | "
+                         f"{r['relative_to_forward']:.2f}× forward |")
+        elif b == "montecarlo":
+            lines.append(f"| montecarlo | {r['variant']} n={r['samples']} | {r['seconds']:.2f} s | "
+                         f"{r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
+        elif b == "compile":
+            lines.append(f"| compile | {r['variant']} | {r['first_call_s']:.2f} s first call | compile ≈ {r['compile_s']:.2f} s |")
+        elif b == "horizon":
+            lines.append(f"| horizon | {r['steps']} steps B=1 | {r['median_s']:.3f} s | {r['us_per_step']:.1f} µs/step |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small sizes (under two minutes); for smoke tests")
+    ap.add_argument("--out", default=str(HERE / "results"), help="results folder (default benchmarks/results)")
+    ap.add_argument("--only", default=None, help="comma-separated subset: forward,baseline,gradient,montecarlo,compile,horizon")
+    args = ap.parse_args(argv)
+    benches = {"forward": forward_throughput, "baseline": baseline_comparison, "gradient": gradient_cost,
+               "montecarlo": montecarlo_overhead, "compile": compile_times, "horizon": horizon_scaling}
+    chosen = args.only.split(",") if args.only else list(benches)
+    rows = []
+    t0 = time.perf_counter()
+    for k in chosen:
+        benches[k](args.quick, rows)
+    env = environment()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now().strftime("%Y-%m-%dT%H%M%S")
+    record = {"quick": args.quick, "environment": env, "rows": rows, "seconds": time.perf_counter() - t0}
+    (out / f"{stamp}.json").write_text(json.dumps(record, indent=2))
+    md = markdown(rows, env, args.quick)
+    (out / "latest.md").write_text(md)
+    print()
+    print(md)
+    print(f"wrote {out / (stamp + '.json')} and {out / 'latest.md'} in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
