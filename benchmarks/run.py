@@ -53,8 +53,12 @@ def timed(fn, repeats):
     return first, float(np.median(times)), float(np.min(times)), float(np.max(times))
 
 
-def batch_runner(mech, steps, dt, devices, dtype=jnp.float64):
-    """A jitted function of a batch of rod/slider masses -> final θ, sharded over ``devices``."""
+def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True):
+    """A jitted function of a batch of rod/slider masses -> final θ, sharded over ``devices``.
+
+    ``nominal_controller``: the controller keeps the nominal model (a robustness study);
+    otherwise it knows each plant exactly (as the hand-written baselines do).
+    """
     key = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB"}[mech.name]
     ref = jm.setpoint(mech.geometry.q_target, 15.0)
     q0 = jnp.asarray(mech.geometry.q0, dtype)
@@ -63,7 +67,7 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64):
 
     def one(m):
         tr = jm.simulate(mech, gains, ref, q0, jnp.zeros(1, dtype), steps * dt, dt, params={**params, key: m},
-                         save_every=steps, controller_params=params)
+                         save_every=steps, controller_params=params if nominal_controller else None)
         return tr.q[-1, 0]
 
     f = jax.vmap(one)
@@ -85,10 +89,10 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64):
 
 def forward_throughput(quick, rows):
     steps = 100 if quick else 200
-    sizes = (1, 64, 1024) if quick else (1, 64, 1024, 16384)
+    sizes = (1, 64) if quick else (1, 64, 1024, 16384)
     dtypes = (jnp.float64,) if quick else (jnp.float64, jnp.float32)
     devs = jax.devices()
-    for name in ("slider_crank", "quick_return", "toggle"):
+    for name in ("slider_crank",) if quick else ("slider_crank", "quick_return", "toggle"):
         mech = jm.mechanism(name)
         for dtype in (dtypes if name == "slider_crank" else dtypes[:1]):
             for nd in (1, 2):
@@ -106,25 +110,29 @@ def forward_throughput(quick, rows):
 
 def baseline_comparison(quick, rows):
     """Slider-crank, 2 s at dt = 1 ms, RK4, float64, B = 1024: jaxmech against numpy RK4 and scipy."""
-    B, t_final, dt = (256 if quick else 1024), 2.0, 1e-3
+    B, t_final, dt = (64 if quick else 1024), 2.0, 1e-3
     steps = round(t_final / dt)
     mech = jm.mechanism("slider_crank")
     masses = np.linspace(0.8, 1.2, B) * mech.params["m2"]
     th0 = np.full(B, 4.712)
     out = {}
     for nd in (1, 2):
-        make = batch_runner(mech, steps, dt, jax.devices()[:nd])
+        make = batch_runner(mech, steps, dt, jax.devices()[:nd], nominal_controller=False)
         fn = make(B)
         theta_jax = np.asarray(fn())
         first, med, lo, hi = timed(fn, 3)
         out[f"jaxmech_{nd}dev"] = (med, lo, hi)
     theta_np = baselines.numpy_rk4(th0, 5.76, 5.0, 0.05, masses, t_final, dt)
     err_np = float(np.abs(theta_np - theta_jax).max())
+    if err_np > 1e-9:
+        raise RuntimeError(f"numpy RK4 baseline disagrees with jaxmech by {err_np:.2e} rad: not the same closed loop")
     _, med, lo, hi = timed(lambda: baselines.numpy_rk4(th0, 5.76, 5.0, 0.05, masses, t_final, dt), 1 if quick else 3)
     out["numpy_rk4"] = (med, lo, hi)
-    n_sc = 8 if quick else 32
+    n_sc = 4 if quick else 32
     theta_sc = baselines.scipy_loop(th0[:n_sc], 5.76, 5.0, 0.05, masses[:n_sc], t_final)
     err_sc = float(np.abs(theta_sc - theta_jax[:n_sc]).max())
+    if err_sc > 1e-5:
+        raise RuntimeError(f"scipy baseline disagrees with jaxmech by {err_sc:.2e} rad: not the same closed loop")
     _, med, lo, hi = timed(lambda: baselines.scipy_loop(th0[:n_sc], 5.76, 5.0, 0.05, masses[:n_sc], t_final), 1)
     scale = B / n_sc  # the loop is linear in the number of samples
     out["scipy_solve_ivp_loop"] = (med * scale, lo * scale, hi * scale)
@@ -141,7 +149,7 @@ def baseline_comparison(quick, rows):
 
 def gradient_cost(quick, rows):
     """One gradient of a 3-gain loss (Λ, K, ε) over a batch, relative to one forward rollout."""
-    B, steps, dt = (16 if quick else 256), (200 if quick else 500), 1e-3
+    B, steps, dt = (8 if quick else 256), (100 if quick else 500), 1e-3
     mech = jm.mechanism("slider_crank")
     masses = jnp.linspace(0.8, 1.2, B) * mech.params["m2"]
     ref = jm.setpoint(5.76, 15.0)
@@ -178,7 +186,7 @@ def gradient_cost(quick, rows):
 
 def montecarlo_overhead(quick, rows):
     """monte_carlo (chunks, statistics) against one plain vmap of simulate on the same batch, 1 and 2 devices."""
-    n = 512 if quick else 10_000
+    n = 128 if quick else 10_000
     t_final, dt = 2.0, 1e-3
     mech = jm.mechanism("slider_crank")
     spread = jm.Spread(relative={"m2": 0.2, "mB": 0.2})
@@ -240,7 +248,7 @@ def compile_times(quick, rows):
 
 def horizon_scaling(quick, rows):
     mech = jm.mechanism("slider_crank")
-    horizons = (1000, 10_000) if quick else (1000, 10_000, 100_000)
+    horizons = (1000,) if quick else (1000, 10_000, 100_000)
     for steps in horizons:
         make = batch_runner(mech, steps, 1e-3, jax.devices()[:1])
         first, med, lo, hi = timed(make(1), 3 if steps <= 10_000 else 1)

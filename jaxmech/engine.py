@@ -158,7 +158,7 @@ def make_mechanism(geometry: Geometry, formulation: str, params: Params) -> Mech
             f"unknown parameter {unknown[0]!r} for {geometry.name}: known are {', '.join(sorted(geometry.defaults))}"
         )
     merged = {**geometry.defaults, **params}
-    if _all_concrete(merged):
+    if all_concrete(merged):
         for k, v in merged.items():
             if not jnp.all(jnp.isfinite(jnp.asarray(v))):
                 raise ValueError(f"parameter {k}={v} of {geometry.name} is not finite")
@@ -166,8 +166,9 @@ def make_mechanism(geometry: Geometry, formulation: str, params: Params) -> Mech
     return Mechanism(geometry, formulation, merged)
 
 
-def _all_concrete(tree) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+def all_concrete(*trees) -> bool:
+    """``True`` when no leaf is a tracer (so Python-level validation can look at the values)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 def require_positive(name: str, params: Params, keys) -> None:
@@ -269,7 +270,7 @@ def kinetic_energy(mech: Mechanism, Q, Qd, params: Params | None = None) -> Arra
 def energy(mech: Mechanism, q, qd, params: Params | None = None) -> Array:
     """Total mechanical energy ``T + V`` [J] at the reduced state ``(q, q̇)``."""
     Q = full_coordinates(mech, q, params)
-    Qd = velocity_map(mech, q, params) @ jnp.atleast_1d(qd)
+    Qd = velocity_map(mech, q, params) @ jnp.atleast_1d(jnp.asarray(qd))
     return kinetic_energy(mech, Q, Qd, params) + potential_energy(mech, Q, params)
 
 
@@ -291,7 +292,7 @@ def velocity_map_rate(mech: Mechanism, q, qd, params: Params | None = None) -> A
     p = resolve_params(mech, params)
     Q = full_coordinates(mech, q, p)
     L = _velocity_map_Q(mech, Q, p)
-    Qd = L @ jnp.atleast_1d(qd)
+    Qd = L @ jnp.atleast_1d(jnp.asarray(qd))
     return jax.jvp(lambda Q_: _velocity_map_Q(mech, Q_, p), (Q,), (Qd,))[1]
 
 
@@ -348,8 +349,8 @@ class ModelTerms(NamedTuple):
 def model_terms(mech: Mechanism, q, qd, params: Params | None = None) -> ModelTerms:
     """Evaluate ``M, L, L̇, N_C, N_G, Φ_Q, A`` and the affine response at ``(q, q̇)``."""
     p = resolve_params(mech, params)
-    q = jnp.atleast_1d(q)
-    qd = jnp.atleast_1d(qd)
+    q = jnp.atleast_1d(jnp.asarray(q))
+    qd = jnp.atleast_1d(jnp.asarray(qd))
     Q = full_coordinates(mech, q, p)
     L = _velocity_map_Q(mech, Q, p)
     Qd = L @ qd

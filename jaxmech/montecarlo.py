@@ -314,8 +314,8 @@ def monte_carlo(
             draws = draw_samples(mech, spread, seed, padded)
             args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
             if n_dev > 1:
-                args = jax.device_put(args, sharding)
-            mets, status, t_status, theta, tau, lam, q_start = run_chunk(*args)
+                args = _to_global(args, sharding)
+            mets, status, t_status, theta, tau, lam, q_start = _to_host(run_chunk(*args))
             keep = slice(0, idx.size)
             piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
                      "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
@@ -323,7 +323,7 @@ def monte_carlo(
                      "theta": np.asarray(theta)[keep], "tau": np.asarray(tau)[keep], "lam": np.asarray(lam)[keep]}
             piece.update({f"param_{k}": np.asarray(v)[keep] for k, v in draws["params"].items()})
             piece.update({f"metric_{k}": np.asarray(v)[keep] for k, v in mets.items()})
-            if path is not None:
+            if path is not None and jax.process_index() == 0:  # one writer on a multi-host run
                 write_npz(path, **piece)
             pieces.append(piece)
         done = hi
@@ -339,6 +339,23 @@ def monte_carlo(
         theta=merged["theta"], tau=merged["tau"], lam=merged["lam"])
     result.summary = summarize(result)
     return result
+
+
+def _to_global(tree, sharding):
+    """Place a batch (identical in every process: the draws are deterministic) on the global mesh."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree_util.tree_map(
+        lambda x: jax.make_array_from_callback(np.shape(x), sharding, lambda idx, x=np.asarray(x): x[idx]), tree)
+
+
+def _to_host(tree):
+    """Gather the results to every process (a no-op copy on one host)."""
+    if jax.process_count() == 1:
+        return jax.tree_util.tree_map(np.asarray, tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree_util.tree_map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
 
 
 def _prepare_resume(out: Path, config: dict) -> Path:
@@ -357,7 +374,7 @@ def _prepare_resume(out: Path, config: dict) -> Path:
             raise ValueError(f"cannot resume from {str(out)!r}: it holds a different study (other mechanism, spread, "
                              "seed, gains or numerics); use another --out")
         config["chunk_size"] = int(old_cfg["chunk_size"])
-    else:
+    elif jax.process_index() == 0:
         write_json(manifest, {"hash": _config_hash(config), "config": json.loads(json.dumps(config, default=str))})
     chunks.mkdir(exist_ok=True)
     return chunks

@@ -107,7 +107,7 @@ def montecarlo_figures(out, result, reference_theta: float, title: str) -> list[
     good = ok & np.isfinite(settle)
     best, best_r = None, -1.0
     for k, v in drivers.items():
-        if good.sum() > 2 and np.std(v[good]) > 0:
+        if good.sum() > 2 and np.std(v[good]) > 0 and np.std(settle[good]) > 0:
             r = abs(np.corrcoef(v[good], settle[good])[0, 1])
             if r > best_r:
                 best, best_r = k, r

@@ -26,6 +26,7 @@ from .dynamics import applied_force, slider_positions, solve_loads
 from .engine import (
     SINGULAR_MARGIN,
     Mechanism,
+    all_concrete,
     accelerations,
     assembly_margin,
     check_assembly,
@@ -210,10 +211,6 @@ def _max_rate(mech, q_start, q_end, params):
     return float(_path_rate(mech, as_vec(q_start), as_vec(q_end), params))
 
 
-def _concrete(*trees) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
-
-
 def _check_gains(gains: Gains, mech: Mechanism, switching: str) -> None:
     for name in ("Lambda", "K", "eps", "alpha_bar", "alpha"):
         v = np.asarray(getattr(gains, name), dtype=float)
@@ -282,7 +279,7 @@ def simulate(
             raise ValueError(f"unknown {what} {value!r}: choose one of {', '.join(names)}")
     if not isinstance(save_every, int) or save_every < 1:
         raise ValueError(f"save_every={save_every!r} must be a positive integer")
-    if not _concrete(t_final, dt):
+    if not all_concrete(t_final, dt):
         raise ValueError("t_final and dt set the number of steps and must be concrete Python numbers, not traced")
     t_final, dt = float(t_final), float(dt)
     if not (math.isfinite(dt) and dt > 0):
@@ -301,11 +298,11 @@ def simulate(
     qd0 = jnp.atleast_1d(jnp.asarray(qd0, dtype))
     if q0.shape != (mech.dof,) or qd0.shape != (mech.dof,):
         raise ValueError(f"q0 and qd0 must have length {mech.dof} for {mech.name}; got {q0.shape} and {qd0.shape}")
-    if _concrete(gains):
+    if all_concrete(gains):
         _check_gains(gains, mech, switching)
-    if _concrete(q0, plant_p):
+    if all_concrete(q0, plant_p):
         check_assembly(mech, q0, plant_p)
-        if _concrete(reference):
+        if all_concrete(reference):
             rate = _max_rate(mech, q0, reference.q_end, plant_p)
             if rate * dt > STABILITY_LIMIT[integrator]:
                 warnings.warn(
