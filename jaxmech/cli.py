@@ -152,6 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="host CPU devices to shard over (default: one per core); ignored on GPU/TPU")
     mc.add_argument("--out", default=None, help="output folder (default ./out/montecarlo-MECH)")
 
+    an = sub.add_parser("animate", help="GIF of the linkage moving under the controller",
+                        description="Simulate MECH under the SMC (paper gains by default) and write a GIF drawn from "
+                                    "the mechanism's named points: links, guides, the slider's trace and a time readout.",
+                        epilog=EPILOG_UNITS)
+    an.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
+    an.add_argument("--Lambda", type=float, default=5.0, help="Λ [1/s] (default 5)")
+    an.add_argument("--K", type=float, default=20.0, help="K [-] (default 20)")
+    an.add_argument("--eps", type=float, default=0.05, help="ε [units of s1ᵀLᵀY1] (default 0.05)")
+    an.add_argument("--target", type=float, default=None, help="θ_d [rad] (default: the paper's)")
+    an.add_argument("--t-final", type=float, default=1.5, help="simulated time [s] (default 1.5)")
+    an.add_argument("--fps", type=float, default=20.0, help="frames per second of simulated time (default 20)")
+    an.add_argument("--out", default="motion.gif", help="GIF to write; its folder must exist (default motion.gif)")
+
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
                    description="Print, for each mechanism, its parameters, Q, M, A = LᵀML, L, N_G and λ at rest at the "
                                "paper's initial angle.", epilog=EPILOG_UNITS)
@@ -319,6 +332,34 @@ def _cmd_montecarlo(args) -> int:
     return 0 if s["ok"] else 1
 
 
+def _cmd_animate(args) -> int:
+    from .animate import animate
+    from .control import Gains
+    from .mechanisms import mechanism
+    from .reference import setpoint
+    from .simulate import simulate, suggested_dt
+
+    out = Path(args.out)
+    if not args.fps > 0:
+        raise ValueError(f"--fps={args.fps} must be > 0")
+    if not out.parent.is_dir():
+        raise ValueError(f"output folder {str(out.parent)!r} does not exist")
+    if not os.access(out.parent, os.W_OK):
+        raise ValueError(f"output folder {str(out.parent)!r} is not writable")
+    mech = mechanism(args.mechanism)
+    geo = mech.geometry
+    target = geo.q_target[0] if args.target is None else args.target
+    dt = suggested_dt(mech, geo.q0, target)
+    frame_steps = max(1, round(1.0 / (args.fps * dt)))
+    n = round(args.t_final / dt)
+    t_final = max(1, n // frame_steps) * frame_steps * dt
+    traj = simulate(mech, Gains(Lambda=args.Lambda, K=args.K, eps=args.eps), setpoint(target, 15.0), geo.q0, [0.0],
+                    t_final, dt, save_every=frame_steps)
+    animate(mech, traj, out, fps=args.fps, title=f"{mech.name}: Λ = {args.Lambda:g}, K = {args.K:g}, ε = {args.eps:g}")
+    print(f"wrote {out} ({len(traj.t)} frames)")
+    return 0
+
+
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
@@ -335,7 +376,7 @@ def main(argv=None) -> int:
     warnings.showwarning = _warning_line
     try:
         commands = {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
-                    "models": _cmd_models}
+                    "animate": _cmd_animate, "models": _cmd_models}
         return commands[args.command](args)
     except ValueError as exc:
         print(f"jaxmech: error: {exc}", file=sys.stderr)

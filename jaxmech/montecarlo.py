@@ -174,7 +174,7 @@ def summarize(result: MonteCarloResult) -> dict:
     ok = result.ok
     stats = {k: _statistics(np.asarray(v)[ok]) for k, v in result.metrics.items()}
     envelopes = {}
-    for name, arr in (("theta", result.theta), ("tau", result.tau)):
+    for name, arr in (("theta", result.theta), ("tau", result.tau), ("lam", result.lam)):
         good = arr[ok]
         envelopes[name] = {p: (np.percentile(good, p, axis=0).tolist() if good.size else []) for p in (5, 50, 95)}
     return {

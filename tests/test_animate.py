@@ -1,0 +1,54 @@
+"""Animations draw the real geometry: constant link lengths, sliders on their guides; bad input is one line."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxmech as jm
+from jaxmech.animate import animate, frames
+
+GUIDES = {"slider_crank": {"B": 0.0}, "quick_return": {"C": "L"}, "toggle": {"B": "f", "C": "h+f"}}
+
+
+@pytest.mark.parametrize("name", ["slider_crank", "quick_return", "toggle", "four_bar"])
+def test_frames_keep_link_lengths_and_guides(name):
+    mech = jm.mechanism(name)
+    dt = 1e-4 if name == "toggle" else 1e-3
+    traj = jm.simulate(mech, jm.Gains(), jm.setpoint(mech.geometry.q_target, 15.0), mech.geometry.q0, [0.0], 0.6, dt,
+                       save_every=round(0.02 / dt))
+    pts = frames(mech, traj)
+    for a, b in mech.geometry.links:
+        length = np.linalg.norm(pts[a] - pts[b], axis=1)
+        assert np.ptp(length) < 1e-9, (a, b, np.ptp(length))
+    p = mech.params
+    for s, y in GUIDES.get(name, {}).items():
+        y = {"L": p.get("L"), "f": p.get("f"), "h+f": p.get("h", 0) + p.get("f", 0)}.get(y, y)
+        np.testing.assert_allclose(pts[s][:, 1], y, atol=1e-9)
+    assert np.ptp(pts[mech.geometry.links[0][1]][:, 0]) > 1e-3  # it really moves
+
+
+def test_gif_is_written_atomically(tmp_path):
+    mech = jm.mechanism("slider_crank")
+    traj = jm.simulate(mech, jm.Gains(), jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.2, 1e-3, save_every=50)
+    out = animate(mech, traj, tmp_path / "m.gif", fps=20)
+    from PIL import Image
+
+    assert Image.open(out).n_frames == len(traj.t)
+    assert [p.name for p in tmp_path.iterdir()] == ["m.gif"]
+    with pytest.raises(ValueError, match="fps=0 must be > 0"):
+        animate(mech, traj, tmp_path / "n.gif", fps=0)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["animate", "crank"], "invalid choice"),
+    (["animate", "toggle", "--fps", "0"], "--fps=0.0 must be > 0"),
+    (["animate", "toggle", "--out", "/nonexistent/dir/m.gif"], "does not exist"),
+])
+def test_animate_bad_input(args, needle, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "jaxmech.cli", *args], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path, env={**os.environ, "JAXMECH_CACHE_DIR": str(tmp_path / "c")})
+    assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr
+    assert not list(tmp_path.glob("*.gif"))
