@@ -165,6 +165,31 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--fps", type=float, default=20.0, help="frames per second of simulated time (default 20)")
     an.add_argument("--out", default="motion.gif", help="GIF to write; its folder must exist (default motion.gif)")
 
+    tu = sub.add_parser("tune", help="tune Λ, K, ε (and ᾱ) by gradient descent through the simulation (optax)",
+                        description="Tune the SMC gains against a differentiable objective (tuning.Objective) by optax "
+                                    "(Adam), with exact gradients through the integrator. --robust tunes over a fixed "
+                                    "batch of plants (masses ±20 %%, friction 0-0.5) and reports a held-out batch. "
+                                    "Writes gains.json, history.json, tuned.png and checkpoint.json (every few steps and "
+                                    "on Ctrl-C; --resume continues bit-for-bit).", epilog=EPILOG_UNITS)
+    tu.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
+    tu.add_argument("--objective", default="paper", help="preset: paper (settle fast, no overshoot, small force error, "
+                                                           "torque ≤ the paper gains' peak), fast, gentle (default paper)")
+    tu.add_argument("--tune", default="Lambda,K,eps", help="gains to tune, from Lambda,K,eps,alpha_bar (default Lambda,K,eps)")
+    tu.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
+    tu.add_argument("--lr", type=float, default=0.05, help="Adam learning rate in the unconstrained space (default 0.05)")
+    tu.add_argument("--torque-limit", type=float, default=None,
+                    help="peak |τ| limit [N·m] (default: the peak with the paper's gains on the nominal plant)")
+    tu.add_argument("--robust", action="store_true", help="tune over a batch of plants: masses ±20 %%, friction μ ∈ [0, 0.5]")
+    tu.add_argument("--batch", type=int, default=16, help="training plants with --robust (default 16)")
+    tu.add_argument("--risk", choices=["mean", "cvar"], default="mean", help="batch loss: mean or CVaR (default mean)")
+    tu.add_argument("--cvar-alpha", type=float, default=0.2, help="CVaR level: the worst fraction averaged (default 0.2)")
+    tu.add_argument("--mode", choices=["auto", "forward", "reverse"], default="auto",
+                    help="gradient mode: forward (jacfwd) for few gains, reverse with checkpointing for many (default auto)")
+    tu.add_argument("--t-final", type=float, default=2.0, help="horizon [s] (default 2)")
+    tu.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: as for simulate)")
+    tu.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    tu.add_argument("--out", default=None, help="output folder (default ./out/tune-MECH)")
+
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
                    description="Print, for each mechanism, its parameters, Q, M, A = LᵀML, L, N_G and λ at rest at the "
                                "paper's initial angle.", epilog=EPILOG_UNITS)
@@ -360,6 +385,54 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+def _cmd_tune(args) -> int:
+    import optax
+
+    from tuning import Objective, tune
+
+    from . import metrics
+    from ._files import ensure_writable_dir, write_json
+    from .control import Gains
+    from .mechanisms import mechanism
+    from .montecarlo import Spread
+    from .plotting import panel_figure
+    from .reference import setpoint
+    from .simulate import simulate, suggested_dt
+
+    mech = mechanism(args.mechanism)
+    geo = mech.geometry
+    dt = args.dt if args.dt is not None else suggested_dt(mech, geo.q0, geo.q_target)
+    ref = setpoint(geo.q_target, 15.0)
+    paper = Gains(Lambda=5.0, K=20.0, eps=0.05)
+    save_every = max(1, round(0.005 / dt))
+    before = simulate(mech, paper, ref, geo.q0, [0.0], args.t_final, dt, save_every=save_every)
+    limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
+    objective = Objective.preset(args.objective, torque_limit=limit)
+    if not args.lr > 0:
+        raise ValueError(f"--lr={args.lr} must be > 0")
+    masses = [k for k in mech.params if k.startswith("m")]
+    spread = Spread(relative={k: 0.2 for k in masses}, friction=(0.0, 0.5) if geo.sliders else None) if args.robust else None
+    out = ensure_writable_dir(args.out or Path("out") / f"tune-{mech.name}")
+    names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
+    result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optax.adam(args.lr), spread=spread,
+                  batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
+                  dt=dt, out_dir=out, resume=args.resume)
+    g = result.gains
+    gains = {k: float(getattr(g, k)) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")}
+    after = simulate(mech, g, ref, geo.q0, [0.0], args.t_final, dt, save_every=save_every)
+    write_json(out / "gains.json", gains)
+    write_json(out / "history.json", {"history": result.history, "objective": objective.weights, "torque_limit": limit,
+                                      "before": metrics.summary(before), "after": metrics.summary(after)})
+    panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
+                 [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": 15.0})
+    b, a = metrics.summary(before), metrics.summary(after)
+    print(f"tuned {', '.join(f'{k}={v:.4g}' for k, v in gains.items())}")
+    print(f"settling (2 %): {b['settling_time_2pct']:.3f} → {a['settling_time_2pct']:.3f} s; overshoot "
+          f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m")
+    print(f"wrote {out / 'gains.json'}, {out / 'history.json'}, {out / 'tuned.png'}")
+    return 0
+
+
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
@@ -376,7 +449,7 @@ def main(argv=None) -> int:
     warnings.showwarning = _warning_line
     try:
         commands = {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
-                    "animate": _cmd_animate, "models": _cmd_models}
+                    "animate": _cmd_animate, "tune": _cmd_tune, "models": _cmd_models}
         return commands[args.command](args)
     except ValueError as exc:
         print(f"jaxmech: error: {exc}", file=sys.stderr)

@@ -1,5 +1,11 @@
-"""Gradient-based gain tuning for jaxmech (issue 5).
+"""Gradient-based gain tuning for jaxmech (losses, bounded parametrisation, optax, robust batches).
 
-Not implemented yet: this package only reserves the name so that ``pip install`` lays out
-the final structure.  Nothing here is public API.
+    from tuning import Objective, tune
+    result = tune(jm.mechanism("slider_crank"), Objective.preset("paper", torque_limit=5.3), jm.setpoint(5.76, 15.0))
 """
+
+from .objective import PRESETS, TERMS, Objective
+from .optimize import TuneResult, TuningError, make_loss, tune
+from .params import DEFAULT_BOUNDS, TUNABLE
+
+__all__ = ["DEFAULT_BOUNDS", "PRESETS", "TERMS", "TUNABLE", "Objective", "TuneResult", "TuningError", "make_loss", "tune"]

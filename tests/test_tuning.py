@@ -1,0 +1,111 @@
+"""Gain tuning: exact gradients against finite differences, bounded parametrisation, resume, failures."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jaxmech as jm
+from tuning import Objective, TuningError, make_loss, tune
+from tuning import params as gp
+
+MECH = jm.mechanism("slider_crank")
+REF = jm.setpoint(5.76, 15.0)
+NAMES = ("Lambda", "K", "eps")
+BOUNDS = gp.check(NAMES, None)
+KW = dict(t_final=0.4, dt=1e-3)
+
+
+def test_gradients_match_central_differences():
+    spread = jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5))
+    draws = jm.montecarlo.draw_samples(MECH, spread, 0, np.arange(3))
+    obj = Objective(weights={"settling": 1.0, "itse": 1.0, "force_error": 0.1, "effort": 1e-3})
+    z0 = gp.from_gains(jm.Gains(Lambda=5.0, K=20.0, eps=0.5), NAMES, BOUNDS)
+    batch = {"params": draws["params"], "mu": draws["mu"]}
+    loss, _, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, **KW)
+    loss_ck, _, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, checkpoint=True, **KW)
+    g_fwd = jax.jit(jax.jacfwd(loss))(z0)
+    g_rev = jax.jit(jax.grad(loss_ck))(z0)  # reverse mode through the checkpointed scan
+    f = jax.jit(loss)
+    h = 1e-5
+    fd = np.array([(f(z0 + h * e) - f(z0 - h * e)) / (2 * h) for e in np.eye(3)])
+    np.testing.assert_allclose(g_fwd, fd, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-10, atol=1e-12)
+
+
+def test_bounded_parametrisation_round_trips_and_stays_inside():
+    g = jm.Gains(Lambda=7.0, K=33.0, eps=0.02, alpha_bar=1.5)
+    names = ("Lambda", "K", "eps", "alpha_bar")
+    b = gp.check(names, None)
+    back = gp.to_gains(gp.from_gains(g, names, b), names, b, g)
+    for n in names:
+        np.testing.assert_allclose(float(getattr(back, n)), float(getattr(g, n)), rtol=1e-12)
+    for z in (jnp.full(4, -40.0), jnp.full(4, 40.0)):
+        out = gp.to_gains(z, names, b, g)
+        for n in names:
+            lo, hi = b[n]
+            assert lo <= float(getattr(out, n)) <= hi
+    assert float(gp.to_gains(jnp.full(4, -40.0), names, b, g).eps) >= b["eps"][0] > 0
+
+
+def test_resume_is_bit_for_bit(tmp_path):
+    obj = Objective.preset("paper", torque_limit=5.3)
+    straight = tune(MECH, obj, REF, steps=4, out_dir=tmp_path / "a", checkpoint_every=2, progress=False, **KW)
+    tune(MECH, obj, REF, steps=2, out_dir=tmp_path / "b", checkpoint_every=2, progress=False, **KW)
+    resumed = tune(MECH, obj, REF, steps=4, out_dir=tmp_path / "b", resume=True, checkpoint_every=2, progress=False, **KW)
+    np.testing.assert_array_equal(straight.z, resumed.z)
+    assert straight.history == resumed.history
+    with pytest.raises(TuningError, match="written for another run"):
+        tune(jm.mechanism("slider_crank", m2=1.3), obj, REF, steps=4, out_dir=tmp_path / "b", resume=True,
+             progress=False, **KW)
+
+
+def test_tuning_improves_the_paper_objective():
+    obj = Objective.preset("paper", torque_limit=5.3)
+    res = tune(MECH, obj, REF, steps=12, optimizer=optax.adam(0.05), progress=False, t_final=1.5, dt=1e-3)
+    assert res.history[-1]["loss"] < 0.85 * res.history[0]["loss"]
+    assert [h["rollouts"] for h in res.history] == [4 * (k + 1) for k in range(12)]  # forward mode: 1 + 3 tangents
+
+
+def _nan_after(n):
+    def init(params):
+        return jnp.zeros((), jnp.int32)
+
+    def update(updates, count, params=None):
+        bad = count >= n
+        return jax.tree_util.tree_map(lambda u: jnp.where(bad, jnp.nan, u), updates), count + 1
+
+    return optax.GradientTransformation(init, update)
+
+
+def test_non_finite_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    obj = Objective.preset("paper", torque_limit=5.3)
+    opt = optax.chain(optax.adam(0.05), _nan_after(3))
+    with pytest.raises(TuningError, match="non-finite gains after the update of step 3"):
+        tune(MECH, obj, REF, steps=10, optimizer=opt, out_dir=tmp_path, checkpoint_every=2, progress=False, **KW)
+    ck = json.loads((tmp_path / "checkpoint.json").read_text())
+    assert ck["step"] == 2 and all(np.isfinite(ck["z"]))
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(names=("Lambda", "mass")), "unknown gain 'mass'"),
+    (dict(bounds={"Lambda": (5.0, 1.0)}), "lower 5.0 must be < upper 1.0"),
+    (dict(bounds={"eps": (0.0, 1.0)}), "lower bound 0.0 must be > 0"),
+    (dict(risk="worst"), "unknown risk 'worst'"),
+    (dict(mode="sideways"), "unknown mode"),
+])
+def test_bad_tuning_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        tune(MECH, Objective.preset("paper", torque_limit=5.3), REF, steps=1, progress=False, **KW, **kwargs)
+
+
+def test_bad_objectives():
+    with pytest.raises(ValueError, match="unknown objective term 'speed'"):
+        Objective(weights={"speed": 1.0})
+    with pytest.raises(ValueError, match="unknown objective 'best'"):
+        Objective.preset("best")
+    with pytest.raises(ValueError, match="needs torque_limit"):
+        Objective.preset("paper")

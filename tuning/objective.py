@@ -1,0 +1,91 @@
+"""Differentiable losses on a :class:`jaxmech.Trajectory`, composable by weight.
+
+With ``e(t) = q(t) − q_d(t_end)``, the step ``Δ = q_d(t_end) − q(0)``, samples ``t_k`` spaced
+``h`` apart, and ``σ`` the logistic function:
+
+* ``settling``  soft time outside the ±band·|Δ| band: ``Σ_k h σ((|e_k| − b|Δ|)/(w|Δ|))`` [s]
+  (equals the settling time for a response that leaves the band once; ``w`` = ``smooth``)
+* ``itse``      time-weighted squared error ``Σ_k h t_k (e_k/Δ)²`` [s²]
+* ``overshoot`` ``Σ_k h relu((q_k − q_d)·sgn Δ / |Δ|)² / t_end`` [-] (zero without overshoot)
+* ``steady_state`` ``(e_end/Δ)²`` [-]
+* ``force_error`` RMS of ``λ − λ_d`` over the run, over ``max(|λ_d|, 1)`` [-]
+* ``effort``    ``Σ_k h τ_k²`` [N²·m²·s]
+* ``chattering`` smooth total variation ``Σ_k (sqrt(Δτ_k² + δ²) − δ)`` [N·m], ``δ = 1e-3``
+* ``torque_limit`` ``softplus(β(max_soft|τ| − τ_max))/β`` with ``max_soft`` a log-sum-exp [N·m]
+  (zero well below the limit; needs ``torque_limit``)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+
+TERMS = ("settling", "itse", "overshoot", "steady_state", "force_error", "effort", "chattering", "torque_limit")
+
+PRESETS = {
+    # the paper's objective: settle fast, no overshoot, small force error, bounded torque
+    "paper": {"settling": 1.0, "overshoot": 50.0, "force_error": 0.1, "torque_limit": 1.0},
+    "fast": {"settling": 1.0, "itse": 1.0},
+    "gentle": {"settling": 1.0, "effort": 0.01, "chattering": 0.01},
+}
+
+
+def _terms(traj, band, smooth, torque_limit):
+    t = traj.t
+    h = t[..., 1] - t[..., 0]
+    target = traj.q_d[..., -1, 0]
+    step = target - traj.q[..., 0, 0]
+    e = traj.q[..., :, 0] - target[..., None]
+    absstep = jnp.abs(step)[..., None]
+    out = {
+        "settling": h * jnp.sum(jax.nn.sigmoid((jnp.abs(e) - band * absstep) / (smooth * absstep)), axis=-1),
+        "itse": h * jnp.sum(t * (e / absstep) ** 2, axis=-1),
+        "overshoot": h * jnp.sum(jax.nn.relu(e * jnp.sign(step)[..., None] / absstep) ** 2, axis=-1) / t[..., -1],
+        "steady_state": (e[..., -1] / jnp.abs(step)) ** 2,
+        "force_error": jnp.sqrt(jnp.mean(jnp.sum((traj.lam - traj.lam_d) ** 2, axis=-1), axis=-1))
+        / jnp.maximum(jnp.max(jnp.abs(traj.lam_d), axis=(-1, -2)), 1.0),
+        "effort": h * jnp.sum(traj.tau[..., 0] ** 2, axis=-1),
+        "chattering": jnp.sum(jnp.sqrt(jnp.diff(traj.tau[..., 0], axis=-1) ** 2 + 1e-6) - 1e-3, axis=-1),
+    }
+    if torque_limit is not None:
+        beta = 200.0 / torque_limit
+        peak = jax.nn.logsumexp(beta * jnp.abs(traj.tau[..., 0]), axis=-1) / beta
+        out["torque_limit"] = jax.nn.softplus(beta * (peak - torque_limit)) / beta
+    return out
+
+
+@dataclass(frozen=True)
+class Objective:
+    """A weighted sum of the terms above.  ``Objective.preset("paper", torque_limit=6.0)`` …"""
+
+    weights: dict = field(default_factory=lambda: dict(PRESETS["paper"]))
+    band: float = 0.02
+    smooth: float = 0.005
+    torque_limit: float | None = None
+
+    def __post_init__(self):
+        unknown = sorted(set(self.weights) - set(TERMS))
+        if unknown:
+            raise ValueError(f"unknown objective term {unknown[0]!r}: choose from {', '.join(TERMS)}")
+        if "torque_limit" in self.weights and self.torque_limit is None:
+            raise ValueError("the torque_limit term needs torque_limit=<N·m>")
+        if self.torque_limit is not None and not self.torque_limit > 0:
+            raise ValueError(f"torque_limit={self.torque_limit} must be > 0")
+        for k, w in self.weights.items():
+            if not w >= 0:
+                raise ValueError(f"weight {k}={w} must be non-negative")
+
+    @classmethod
+    def preset(cls, name: str, **kw) -> "Objective":
+        if name not in PRESETS:
+            raise ValueError(f"unknown objective {name!r}: choose one of {', '.join(PRESETS)}")
+        return cls(weights=dict(PRESETS[name]), **kw)
+
+    def terms(self, traj) -> dict:
+        return _terms(traj, self.band, self.smooth, self.torque_limit)
+
+    def __call__(self, traj):
+        terms = self.terms(traj)
+        return sum(w * terms[k] for k, w in self.weights.items())

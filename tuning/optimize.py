@@ -1,0 +1,195 @@
+"""Gradient-based gain tuning with optax, robust over a batch of parameter draws.
+
+The loss is an :class:`~tuning.objective.Objective` of the closed-loop trajectory, averaged
+(``risk="mean"``) or taken as a CVaR (``risk="cvar"``: the mean of the worst
+``cvar_alpha`` fraction) over a fixed training batch of plants drawn from a
+:class:`jaxmech.Spread`; the controller keeps the nominal model.  Gradients run end to
+end through the integrator: forward mode (``jax.jacfwd``) for a handful of gains,
+reverse mode with a ``jax.checkpoint`` per step for many (``mode="auto"`` picks forward
+for up to 4 gains).
+
+Checkpoints (``checkpoint.json``: iterate, optimiser state, history, configuration) are
+written atomically every ``checkpoint_every`` steps and on Ctrl-C; ``resume=True``
+continues bit-for-bit.  A non-finite loss or gradient stops the run with
+:class:`TuningError`, leaving the last good checkpoint in place.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxmech as jm
+from jaxmech._files import ensure_writable_dir, write_json
+
+from . import params as gainparams
+from .objective import Objective
+
+
+class TuningError(ValueError):
+    """A tuning run stopped: non-finite loss or gradient, or a checkpoint that does not match."""
+
+
+@dataclass
+class TuneResult:
+    gains: jm.Gains
+    initial: jm.Gains
+    history: list = field(default_factory=list)
+    z: np.ndarray | None = None
+
+
+def _draws(mech, spread, n, seed):
+    if spread is None or n == 0:
+        return {"params": {}, "mu": jnp.zeros((max(n, 1),))}
+    d = jm.montecarlo.draw_samples(mech, spread, seed, np.arange(n))
+    return {"params": d["params"], "mu": d["mu"]}
+
+
+def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
+              risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False):
+    """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable."""
+    nominal = mech.params
+    q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
+    n_steps = round(t_final / dt)
+    save_every = max(1, round(save_dt / dt))
+    while n_steps % save_every:
+        save_every -= 1
+
+    def one(gains, p, mu):
+        loads = jm.Loads(coulomb=mu) if friction else None
+        tr = jm.simulate(mech, gains, reference, q0, jnp.zeros_like(q0), t_final, dt, params={**nominal, **p},
+                         save_every=save_every, loads=loads, controller_params=nominal, checkpoint=checkpoint)
+        return tr
+
+    def per_sample(z):
+        g = gainparams.to_gains(z, names, bounds, base)
+        return jax.vmap(lambda p, mu: objective(one(g, p, mu)), in_axes=(0, 0))(draws["params"], draws["mu"]) \
+            if draws["params"] else jax.vmap(lambda mu: objective(one(g, {}, mu)))(draws["mu"])
+
+    def loss(z):
+        v = per_sample(z)
+        if risk == "mean":
+            return jnp.mean(v)
+        k = max(1, math.ceil(cvar_alpha * v.shape[0]))
+        return jnp.mean(jnp.sort(v)[-k:])
+
+    def trajectories(gains):
+        if draws["params"]:
+            return jax.vmap(lambda p, mu: one(gains, p, mu))(draws["params"], draws["mu"])
+        return jax.vmap(lambda mu: one(gains, {}, mu))(draws["mu"])
+
+    return loss, per_sample, trajectories
+
+
+def _config_hash(config):
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _save(path, z, opt_state, step, history, config):
+    leaves = jax.tree_util.tree_leaves(opt_state)
+    write_json(path, {"config": config, "hash": _config_hash(config), "step": step, "z": np.asarray(z).tolist(),
+                      "opt_state": [{"dtype": str(np.asarray(x).dtype), "value": np.asarray(x).tolist()} for x in leaves],
+                      "history": history})
+
+
+def _load(path, config, opt_state_template):
+    try:
+        ck = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise TuningError(f"cannot resume: {path} is unreadable ({exc})") from None
+    if ck.get("hash") != _config_hash(config):
+        old = ck.get("config", {})
+        what = ", ".join(k for k in config if old.get(k) != json.loads(json.dumps(config, default=str)).get(k)) or "?"
+        raise TuningError(f"cannot resume from {path}: it was written for another run (differs in: {what})")
+    treedef = jax.tree_util.tree_structure(opt_state_template)
+    leaves = [jnp.asarray(np.asarray(x["value"], dtype=x["dtype"])) for x in ck["opt_state"]]
+    return jnp.asarray(ck["z"]), jax.tree_util.tree_unflatten(treedef, leaves), ck["step"], ck["history"]
+
+
+def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"), bounds=None, init: jm.Gains | None = None,
+         steps: int = 60, optimizer: optax.GradientTransformation | None = None, spread: jm.Spread | None = None,
+         batch: int = 16, seed: int = 0, risk: str = "mean", cvar_alpha: float = 0.2, mode: str = "auto",
+         t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
+         progress: bool = True) -> TuneResult:
+    """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax."""
+    bounds = gainparams.check(tuple(names), bounds)
+    names = tuple(names)
+    if risk not in ("mean", "cvar"):
+        raise ValueError(f"unknown risk {risk!r}: choose 'mean' or 'cvar'")
+    if not 0 < cvar_alpha <= 1:
+        raise ValueError(f"cvar_alpha={cvar_alpha} must be in (0, 1]")
+    if mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"unknown mode {mode!r}: choose 'auto', 'forward' or 'reverse'")
+    if not (isinstance(steps, int) and steps >= 0):
+        raise ValueError(f"steps={steps} must be a non-negative integer")
+    if spread is not None:
+        jm.montecarlo.validate_spread(spread, mech)
+    init = init or jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
+    mode = ("forward" if len(names) <= 4 else "reverse") if mode == "auto" else mode
+    draws = _draws(mech, spread, batch if spread is not None else 1, seed)
+    friction = spread is not None and spread.friction is not None
+    loss, _, _ = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt, risk=risk,
+                           cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
+    grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
+    value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z)))
+    opt = optimizer or optax.adam(0.1)
+    z = gainparams.from_gains(init, names, bounds)
+    state = opt.init(z)
+    config = {"mechanism": mech.name, "params": {k: float(v) for k, v in mech.params.items()},
+              "objective": {"weights": objective.weights, "band": objective.band, "smooth": objective.smooth,
+                            "torque_limit": objective.torque_limit},
+              "names": list(names), "bounds": bounds, "init": {k: float(np.asarray(v)) for k, v in asdict(init).items()},
+              "spread": asdict(spread) if spread is not None else None, "batch": batch, "seed": seed, "risk": risk,
+              "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt}
+    config = json.loads(json.dumps(config, default=str))
+    history, start = [], 0
+    ck_path = None
+    if out_dir is not None:
+        ck_path = ensure_writable_dir(out_dir) / "checkpoint.json"
+        if resume and ck_path.exists():
+            z, state, start, history = _load(ck_path, config, state)
+        elif resume:
+            raise TuningError(f"cannot resume: {ck_path} does not exist")
+    rollouts_per_step = draws["mu"].shape[0] * ((len(names) + 1) if mode == "forward" else 3)
+    t0 = time.perf_counter()
+    step = start
+    try:
+        while step < steps:
+            val, g = value_and_grad(z)
+            val, gnorm = float(val), float(jnp.linalg.norm(g))
+            if not (math.isfinite(val) and math.isfinite(gnorm)):
+                cause = "loss" if not math.isfinite(val) else "gradient"
+                raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
+                                  + (f" in {ck_path}" if ck_path else ""))
+            gains = gainparams.to_gains(z, names, bounds, init)
+            rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step
+            history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
+                            "gains": {n: float(getattr(gains, n)) for n in names}})
+            updates, new_state = opt.update(g, state, z)
+            new_z = optax.apply_updates(z, updates)
+            if not bool(jnp.all(jnp.isfinite(new_z))):
+                raise TuningError(f"non-finite gains after the update of step {step}; the last good checkpoint is kept"
+                                  + (f" in {ck_path}" if ck_path else ""))
+            z, state = new_z, new_state
+            step += 1
+            if progress:
+                rate = (step - start) * rollouts_per_step / (time.perf_counter() - t0)
+                print(f"step {step:4d}/{steps}  loss {val:.6g}  |grad| {gnorm:.3g}  {rate:.0f} rollouts/s  "
+                      + " ".join(f"{n}={v:.4g}" for n, v in history[-1]["gains"].items()), file=sys.stderr, flush=True)
+            if ck_path is not None and (step % checkpoint_every == 0 or step == steps):
+                _save(ck_path, z, state, step, history, config)
+    except KeyboardInterrupt:
+        if ck_path is not None and len(history) == step:
+            _save(ck_path, z, state, step, history, config)
+        raise
+    return TuneResult(gainparams.to_gains(z, names, bounds, init), init, history, np.asarray(z))
