@@ -95,3 +95,14 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     assert all(r["draws"] == 8 for r in metrics["robustness"].values())
     assert "## Robustness (Monte Carlo)" in report
     assert metrics["seconds"] < 120
+
+
+def test_tune_writes_gains_and_resumes(tmp_path):
+    out = tmp_path / "tune"
+    assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--out", str(out)]) == 0
+    gains = json.loads((out / "gains.json").read_text())
+    assert set(gains) == {"Lambda", "K", "eps", "alpha_bar", "alpha"}
+    assert len(json.loads((out / "history.json").read_text())["history"]) == 3
+    assert main(["tune", "slider_crank", "--steps", "4", "--t-final", "0.5", "--resume", "--out", str(out)]) == 0
+    assert len(json.loads((out / "history.json").read_text())["history"]) == 4
+    assert main(["tune", "slider_crank", "--tune", "Lambda,mass", "--out", str(tmp_path / "x")]) == 2
