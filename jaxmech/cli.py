@@ -210,7 +210,7 @@ def _cmd_models(args) -> int:
         q = jnp.array(geo.q0)
         Q = engine.full_coordinates(mech, q)
         print(f"== {name}: {geo.description}")
-        print(f"   params: " + ", ".join(f"{k}={float(v):.6g}" for k, v in mech.params.items()))
+        print("   params: " + ", ".join(f"{k}={float(v):.6g}" for k, v in mech.params.items()))
         print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {geo.coordinates[-1]} = {geo.q0[0]}")
         print(f"   M(Q) =\n{np.asarray(engine.mass_matrix(mech, Q))}")
         print(f"   L = {np.asarray(engine.velocity_map(mech, q))[:, 0]},  A = LᵀML = {float(engine.reduced_inertia(mech, q)[0, 0]):.6g} kg·m²")
@@ -220,7 +220,6 @@ def _cmd_models(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    import numpy as np
 
     from . import metrics
     from ._files import ensure_writable_dir, write_json, write_npz
@@ -319,7 +318,6 @@ def _spreads(text):
 
 def _cmd_montecarlo(args) -> int:
     import jax
-    import numpy as np
 
     from ._files import ensure_writable_dir, write_json, write_npz
     from .control import Gains

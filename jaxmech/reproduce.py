@@ -20,6 +20,7 @@ import numpy as np
 
 from . import metrics
 from ._files import ensure_writable_dir, write_json, write_text
+from .animate import animate
 from .control import Gains
 from .dynamics import multipliers
 from .engine import model_terms
@@ -301,8 +302,12 @@ def reproduce(out_dir, progress=print, draws: int = 64) -> dict:
         progress(f"      settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
                  f"peak |τ| {s['peak_torque']:.3g} N·m  [{time.perf_counter() - t0:.1f} s]")
     robust = _robustness(draws, progress) if draws else {}
-    progress("writing figures ...")
+    progress("writing figures and animations ...")
     figures = _figures(out, runs)
+    for key in ("slider_crank", "quick_return", "toggle"):
+        mech, _, traj = runs[key]
+        animate(mech, traj, out / f"motion_{key}.gif", fps=15, title=f"{key} under the paper's SMC")
+        figures.append(f"motion_{key}.gif")
     claims = _claims(m, runs) + _robust_claims(robust)
     elapsed = time.perf_counter() - start
     write_json(out / "metrics.json", {"cases": m, "claims": claims, "choices": CHOICES, "robustness": robust,

@@ -21,7 +21,7 @@ from . import _linalg
 import numpy as np
 
 from . import _precision
-from .control import REGRESSORS, SWITCHING, Gains, as_matrix, control
+from .control import REGRESSORS, SWITCHING, Gains, control
 from .dynamics import applied_force, slider_positions, solve_loads
 from .engine import (
     SINGULAR_MARGIN,
@@ -273,7 +273,7 @@ def simulate(
         ValueError: for a bad step, horizon, gain, name, or an initial angle at which the
             mechanism cannot assemble (checked only for concrete, non-traced inputs).
     """
-    for value, names, what in ((regressor, REGRESSORS, "regressor"), (switching, ("sat", "tanh", "sign"), "switching"),
+    for value, names, what in ((regressor, REGRESSORS, "regressor"), (switching, SWITCHING, "switching"),
                                (integrator, tuple(INTEGRATORS), "integrator"), (reference.kind, KINDS, "reference kind")):
         if value not in names:
             raise ValueError(f"unknown {what} {value!r}: choose one of {', '.join(names)}")

@@ -1,7 +1,6 @@
 """The closed loop against an independent implementation integrated by scipy's solve_ivp."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp

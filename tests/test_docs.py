@@ -26,7 +26,7 @@ def test_code_blocks_run(block, tmp_path, monkeypatch):
 @pytest.mark.parametrize("script,args", [
     ("single_simulation.py", ["--t-final", "0.05"]),
     ("mass_sweep.py", ["--t-final", "0.05", "--n", "4"]),
-    ("robustness_study.py", ["--t-final", "0.05", "--n", "8"]),
+    ("robust_tuning.py", ["--t-final", "0.1", "--steps", "2", "--batch", "2"]),
 ])
 def test_examples_run(script, args, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

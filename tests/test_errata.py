@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import jaxmech as jm
 from jaxmech.engine import model_terms
@@ -45,7 +44,6 @@ def test_toggle_initial_angle_is_theta1():
     xB0 = float(jm.slider_positions(mech, Q0)[0])
     xB1 = float(jm.slider_positions(mech, jm.full_coordinates(mech, [5.76]))[0])
     assert abs(xB0 - 0.104) < 5e-4 and abs(xB1 - 0.114) < 5e-4  # ... θ1 is, and x_B goes 0.104 → 0.114 m
-    r1, r3 = mech.params["r1"], mech.params["r3"]
     assert abs(np.cos(1.5 * np.pi)) < 1e-15  # with θ2 = 3π/2, L21 = −r1 cos θ1 /(r3 cos θ2) is infinite
     assert np.isfinite(float(jm.velocity_map(mech, [4.712])[1, 0]))
 
@@ -66,7 +64,6 @@ def test_reconstructed_geometry_statements():
 def test_eq54_corrected_rows(rng):
     """Eq. (54): row 3's A×L21 is H×L21 and row 2's K_W×T is K_W×L21."""
     mech = jm.mechanism("toggle")
-    p = mech.params
     for _ in range(8):
         q, qd = rng.uniform(4.7, 5.8, 1), rng.normal(size=1)
         t = model_terms(mech, q, qd)

@@ -54,7 +54,7 @@ def dependent(q, p):
 
 
 def points(Q, p):
-    beta, gamma, theta = Q[0], Q[1], Q[2]
+    beta, theta = Q[0], Q[2]
     zero = jnp.zeros_like(theta)
     A = (p["a"] * jnp.cos(theta), p["a"] * jnp.sin(theta))
     return {
