@@ -83,12 +83,12 @@ CASES = (
 @jax.jit
 def _force_error_check(mech, traj, K):
     """Largest deviation of λ − λ_d from (I+K)⁻¹λ_m over the run, λ_m recomputed from U_m (DESIGN.md §4)."""
-    def one(q, qd, Q, U, lam_c, lam, lam_d):
+    def one(q, qd, U, lam_c, lam, lam_d):
         Phi = model_terms(mech, q, qd).Phi_Q
         lam_m = multipliers(mech, q, qd, U - Phi.T @ lam_c)
         return jnp.max(jnp.abs(lam - lam_d - lam_m / (1.0 + K)))
 
-    return jnp.max(jax.vmap(one)(traj.q, traj.qd, traj.Q, traj.U, traj.lam_c, traj.lam, traj.lam_d))
+    return jnp.max(jax.vmap(one)(traj.q, traj.qd, traj.U, traj.lam_c, traj.lam, traj.lam_d))
 
 
 def _figures(out: Path, runs: dict) -> list[str]:

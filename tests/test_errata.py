@@ -44,7 +44,7 @@ def test_toggle_initial_angle_is_theta1():
     xB0 = float(jm.slider_positions(mech, Q0)[0])
     xB1 = float(jm.slider_positions(mech, jm.full_coordinates(mech, [5.76]))[0])
     assert abs(xB0 - 0.104) < 5e-4 and abs(xB1 - 0.114) < 5e-4  # ... θ1 is, and x_B goes 0.104 → 0.114 m
-    assert abs(np.cos(1.5 * np.pi)) < 1e-15  # with θ2 = 3π/2, L21 = −r1 cos θ1 /(r3 cos θ2) is infinite
+    # with θ2 = 3π/2 (cos θ2 = 0), L21 = −r1 cos θ1 /(r3 cos θ2) of Eq. (52) would be infinite; at θ1 it is finite
     assert np.isfinite(float(jm.velocity_map(mech, [4.712])[1, 0]))
 
 
