@@ -188,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--t-final", type=float, default=2.0, help="horizon [s] (default 2)")
     tu.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: as for simulate)")
     tu.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    tu.add_argument("--compare", action="store_true",
+                    help="also run random search and Nelder-Mead on the same loss with the same budget in rollouts, "
+                         "and plot loss against rollouts (loss_vs_rollouts.png)")
     tu.add_argument("--out", default=None, help="output folder (default ./out/tune-MECH)")
 
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
@@ -419,8 +422,10 @@ def _cmd_tune(args) -> int:
     gains = {k: float(getattr(g, k)) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")}
     after = simulate(mech, g, ref, geo.q0, [0.0], args.t_final, dt, save_every=save_every)
     write_json(out / "gains.json", gains)
+    comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare else None
     write_json(out / "history.json", {"history": result.history, "objective": objective.weights, "torque_limit": limit,
-                                      "before": metrics.summary(before), "after": metrics.summary(after)})
+                                      "before": metrics.summary(before), "after": metrics.summary(after),
+                                      "comparison": comparison})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
                  [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": 15.0})
     b, a = metrics.summary(before), metrics.summary(after)
@@ -429,6 +434,51 @@ def _cmd_tune(args) -> int:
           f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m")
     print(f"wrote {out / 'gains.json'}, {out / 'history.json'}, {out / 'tuned.png'}")
     return 0
+
+
+def _compare(mech, objective, ref, names, result, spread, args, dt, out):
+    """Random search and Nelder–Mead with the gradient run's budget; a loss-against-rollouts figure."""
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tuning import compare, make_loss
+    from tuning import params as gainparams
+    from tuning.optimize import _draws
+
+    from ._files import atomic_path
+
+    bounds = gainparams.check(names, None)
+    draws = _draws(mech, spread, args.batch if spread is not None else 1, 0)
+    per_eval = int(draws["mu"].shape[0])
+    loss, _, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
+                           risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None)
+    f = jax.jit(loss)
+    budget = result.history[-1]["rollouts"] if result.history else per_eval
+    evaluations = max(1, budget // per_eval)
+    print(f"gradient-free baselines: {evaluations} loss evaluations each ({budget} rollouts) ...", file=sys.stderr)
+    runs = {"gradient (Adam, forward mode)": [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1]))
+                                              for k, h in enumerate(result.history)],
+            "random search": compare.random_search(f, len(names), evaluations, per_eval=per_eval),
+            "Nelder-Mead": compare.nelder_mead(f, gainparams.from_gains(result.initial, names, bounds), evaluations,
+                                               per_eval=per_eval)}
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for label, pts in runs.items():
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], label=label)
+    ax.set_xlabel("simulated rollouts")
+    ax.set_ylabel("best loss so far")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(out / "loss_vs_rollouts.png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    best = {k: v[-1][1] for k, v in runs.items()}
+    print("best loss at equal budget: " + ", ".join(f"{k} {v:.4g}" for k, v in best.items()))
+    return {"budget_rollouts": budget, "curves": runs, "best": best}
 
 
 def _cmd_reproduce(args) -> int:

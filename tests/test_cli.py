@@ -99,7 +99,10 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
 
 def test_tune_writes_gains_and_resumes(tmp_path):
     out = tmp_path / "tune"
-    assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--out", str(out)]) == 0
+    assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--compare", "--out", str(out)]) == 0
+    assert (out / "loss_vs_rollouts.png").exists()
+    comparison = json.loads((out / "history.json").read_text())["comparison"]
+    assert set(comparison["best"]) == {"gradient (Adam, forward mode)", "random search", "Nelder-Mead"}
     gains = json.loads((out / "gains.json").read_text())
     assert set(gains) == {"Lambda", "K", "eps", "alpha_bar", "alpha"}
     assert len(json.loads((out / "history.json").read_text())["history"]) == 3

@@ -109,3 +109,15 @@ def test_bad_objectives():
         Objective.preset("best")
     with pytest.raises(ValueError, match="needs torque_limit"):
         Objective.preset("paper")
+
+
+def test_gradient_free_baselines_count_rollouts_and_minimise():
+    from tuning.compare import nelder_mead, random_search
+
+    f = lambda z: float(np.sum((np.asarray(z) - np.array([1.0, -2.0])) ** 2))  # noqa: E731
+    nm = nelder_mead(f, np.zeros(2), evaluations=200, per_eval=16)
+    assert len(nm) == 200 and nm[-1][0] == 200 * 16
+    assert nm[-1][1] < 1e-8
+    rs = random_search(f, 2, 50, seed=1, per_eval=16)
+    assert [r[0] for r in rs] == [16 * (k + 1) for k in range(50)]
+    assert all(b >= a for a, b in zip([r[1] for r in rs][1:], [r[1] for r in rs][:-1]))  # best-so-far never rises
