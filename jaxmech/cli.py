@@ -70,9 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "write the panels of Figures 5-11 as PNG files, metrics.json and report.md (a claims "
                                    "table).  Takes under a minute on 2 cores.", epilog=EPILOG_UNITS)
     r.add_argument("--out", default="reproduce", help="output folder (created if missing; default: ./reproduce)")
-    r.add_argument("--draws", type=int, default=64,
+    r.add_argument("--draws", type=int, default=32,
                    help="Monte-Carlo draws per mechanism for the robustness section (masses ±20 %%, friction 0-0.5); "
-                        "0 skips it, 1000 is the full study (default 64)")
+                        "0 skips it, 1000 is the full study (default 32)")
 
     s = sub.add_parser("simulate", help="simulate one mechanism under the SMC and write .npz, .json and a PNG",
                        description="Simulate MECH under the force/motion SMC of the paper (Eq. 15) and write "

@@ -195,7 +195,7 @@ def _robust_report(robust: dict, m: dict) -> str:
                      f"{st['p95']:.3f} | {100 * r['overshoot']['p95']:.2f} | {pt['p5']:.4g} / {pt['p50']:.4g} / "
                      f"{pt['p95']:.4g} | {r['force_error_final']['p95']:.3g} | {r['seconds']:.1f} |")
     lines += ["", "`jaxmech reproduce --draws 1000` runs the full study (1,000 draws per mechanism, several minutes on "
-              "2 cores); the default is 64 draws so that the whole reproduction stays under a minute.", ""]
+              "2 cores); the default is 32 draws so that the whole reproduction, compilation included, stays under a minute.", ""]
     return "\n".join(lines)
 
 
@@ -278,7 +278,7 @@ def _robustness(draws: int, progress) -> dict:
     return out
 
 
-def reproduce(out_dir, progress=print, draws: int = 64) -> dict:
+def reproduce(out_dir, progress=print, draws: int = 32) -> dict:
     """Run every case, write figures, ``metrics.json`` and ``report.md`` to ``out_dir``; return the metrics.
 
     ``draws`` plants per mechanism for the robustness section (0 skips it).
@@ -306,7 +306,7 @@ def reproduce(out_dir, progress=print, draws: int = 64) -> dict:
     figures = _figures(out, runs)
     for key in ("slider_crank", "quick_return", "toggle"):
         mech, _, traj = runs[key]
-        animate(mech, traj, out / f"motion_{key}.gif", fps=15, title=f"{key} under the paper's SMC")
+        animate(mech, traj, out / f"motion_{key}.gif", fps=10, title=f"{key} under the paper's SMC")
         figures.append(f"motion_{key}.gif")
     claims = _claims(m, runs) + _robust_claims(robust)
     elapsed = time.perf_counter() - start
