@@ -343,7 +343,6 @@ class ModelTerms(NamedTuple):
     A: Array
     bias: Array
     P: Array
-    margin: Array
 
 
 def model_terms(mech: Mechanism, q, qd, params: Params | None = None) -> ModelTerms:
@@ -364,7 +363,7 @@ def model_terms(mech: Mechanism, q, qd, params: Params | None = None) -> ModelTe
     ML = M @ L
     projector = jnp.eye(mech.n, dtype=M.dtype) - ML @ _linalg.solve(A, L.T)
     P = _linalg.solve(Phi_Q @ Phi_Q.T, Phi_Q @ projector)
-    return ModelTerms(Q, Qd, M, L, Ld, Nc, NG, Phi_Q, A, bias, P, assembly_margin(Phi_Q, mech.m, length_scale(mech, p)))
+    return ModelTerms(Q, Qd, M, L, Ld, Nc, NG, Phi_Q, A, bias, P)
 
 
 def accelerations(terms: ModelTerms, G: Array) -> Array:

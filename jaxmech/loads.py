@@ -51,10 +51,6 @@ class Loads:
     friction: bool = True
 
 
-def no_loads() -> Loads:
-    return Loads(friction=False)
-
-
 def friction_force(loads: Loads, normal, velocity):
     """``F = −μ |N| tanh(v / v_smooth) − c v`` along ``+x`` [N], elementwise over sliders."""
     return -loads.coulomb * jnp.abs(normal) * jnp.tanh(velocity / loads.smoothing) - loads.viscous * velocity

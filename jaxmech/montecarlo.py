@@ -46,11 +46,11 @@ from .control import Gains
 from .engine import Mechanism
 from .loads import Loads
 from .reference import Reference
-from .simulate import simulate
+from .simulate import STATUS_NAMES, simulate
 
 CANDIDATES = 32
 ENVELOPE_POINTS = 201
-REASONS = {0: "ok", 1: "singular", 2: "non-finite", 3: "cannot assemble at q0"}
+REASONS = {**STATUS_NAMES, 3: "cannot assemble at q0"}
 
 
 @dataclass(frozen=True)

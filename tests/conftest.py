@@ -35,3 +35,16 @@ def random_states(name, rng, count):
 
 def paper_mech(name, formulation="paper"):
     return jm.mechanism(name, formulation)
+
+
+def full_state_terms(mech, q, qd):
+    """``(Q, Q̇, M, h = N_C Q̇ + N_G, Φ_Q, Φ̇_Q Q̇)`` for the direct KKT solves of the tests."""
+    import jax.numpy as jnp
+
+    Q = jm.full_coordinates(mech, q)
+    Qd = jm.velocity_map(mech, q) @ qd
+    M = jm.mass_matrix(mech, Q)
+    h = jm.coriolis_matrix(mech, Q, Qd) @ Qd + jm.gravity_vector(mech, Q)
+    Phi_Q = jm.constraint_jacobian(mech, Q)
+    Phi_dot_Qd = jnp.einsum("kij,i,j->k", jax.hessian(lambda Q_: jm.constraint(mech, Q_))(Q), Qd, Qd)
+    return Q, Qd, M, h, Phi_Q, Phi_dot_Qd

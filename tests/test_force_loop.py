@@ -7,18 +7,13 @@ import pytest
 
 import jaxmech as jm
 
-from conftest import PAPER
+from conftest import PAPER, full_state_terms
 
 
 def _kkt_with_feedback(mech, q, qd, U_m, K, lam_d):
     """Direct solve of M Q̈ + Φᵀλ = U_m + Φᵀλ_c − h, Φ Q̈ = −Φ̇Q̇ with λ_c = λ_d − K(λ − λ_d)."""
     n, m = mech.n, mech.m
-    Q = jm.full_coordinates(mech, q)
-    Qd = jm.velocity_map(mech, q) @ qd
-    M = jm.mass_matrix(mech, Q)
-    h = jm.coriolis_matrix(mech, Q, Qd) @ Qd + jm.gravity_vector(mech, Q)
-    Phi = jm.constraint_jacobian(mech, Q)
-    Phid = jnp.einsum("kij,i,j->k", jax.hessian(lambda Q_: jm.constraint(mech, Q_))(Q), Qd, Qd)
+    _, _, M, h, Phi, Phid = full_state_terms(mech, q, qd)
     I = jnp.eye(m)
     lhs = jnp.block([[M, Phi.T @ (I + K)], [Phi, jnp.zeros((m, m))]])
     rhs = jnp.concatenate([U_m + Phi.T @ ((I + K) @ lam_d) - h, -Phid])

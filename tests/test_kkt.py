@@ -7,7 +7,7 @@ import pytest
 
 import jaxmech as jm
 
-from conftest import ALL, random_states
+from conftest import ALL, full_state_terms, random_states
 
 
 @pytest.mark.parametrize("formulation", ["paper", "guide"])
@@ -22,12 +22,7 @@ def test_multipliers_match_kkt(name, formulation, rng):
     @jax.jit
     def both(q, qd, U, f):
         loads = jm.Loads(slider_force=f, friction=False)
-        Q = jm.full_coordinates(mech, q)
-        Qd = jm.velocity_map(mech, q) @ qd
-        M = jm.mass_matrix(mech, Q)
-        h = jm.coriolis_matrix(mech, Q, Qd) @ Qd + jm.gravity_vector(mech, Q)
-        Phi_Q = jm.constraint_jacobian(mech, Q)
-        Phi_dot_Qd = jnp.einsum("kij,i,j->k", jax.hessian(lambda Q_: jm.constraint(mech, Q_))(Q), Qd, Qd)
+        Q, _, M, h, Phi_Q, Phi_dot_Qd = full_state_terms(mech, q, qd)
         G = U + jm.applied_force(mech, Q, f)
         kkt = jnp.block([[M, Phi_Q.T], [Phi_Q, jnp.zeros((m, m))]])
         sol = jnp.linalg.solve(kkt, jnp.concatenate([G - h, -Phi_dot_Qd]))
