@@ -122,10 +122,9 @@ def solve_loads(
     normal = jnp.zeros((ns,), dtype)
     if ns and loads is not None and loads.friction:
         gt = _guide_terms(mech, terms, q, qd, p)
-        rows = jnp.array(geo.guide_rows)
         # normal force N = -λ_guide[rows], affine in the friction forces F: N = a + B F
-        a = -(gt.P @ (G0 - gt.bias) + gt.P @ Phi_c.T @ E0)[rows]
-        B = -(gt.P @ Jx.T + gt.P @ Phi_c.T @ E1)[rows]
+        a = -_rows(gt.P @ (G0 - gt.bias) + gt.P @ Phi_c.T @ E0, geo.guide_rows)
+        B = -_rows(gt.P @ Jx.T + gt.P @ Phi_c.T @ E1, geo.guide_rows)
         v = Jx @ terms.Qd
         mu = jnp.broadcast_to(loads.coulomb, (ns,))
         slip = jnp.tanh(v / loads.smoothing)
@@ -183,4 +182,9 @@ def constraint_forces(mech: Mechanism, q, qd, U, params: Params | None = None, l
 def normal_forces(mech: Mechanism, q, qd, U, params: Params | None = None, loads: Loads | None = None):
     """Guide normal reaction on each slider [N] (positive pushes the slider up): ``−λ_guide`` of its guide row."""
     lam = multipliers(mech.with_formulation("guide"), q, qd, U, params, loads)
-    return -lam[jnp.array(mech.geometry.guide_rows, dtype=int)]
+    return -_rows(lam, mech.geometry.guide_rows)
+
+
+def _rows(x, rows):
+    """``x[rows]`` for a static tuple of rows, as slices (not a gather: see :mod:`jaxmech._scalarize`)."""
+    return jnp.stack([x[i] for i in rows])

@@ -21,6 +21,7 @@ from . import _linalg
 import numpy as np
 
 from . import _precision
+from ._scalarize import scalarize
 from .control import REGRESSORS, SWITCHING, Gains, control
 from .dynamics import applied_force, slider_positions, solve_loads
 from .engine import (
@@ -126,30 +127,43 @@ def _closed_loop(mech, plant_p, ctrl_p, gains, reference, loads, regressor, swit
 
 
 @partial(jax.jit, static_argnames=("regressor", "switching", "integrator", "n_save", "save_every", "shared_model",
-                                   "checkpoint"))
+                                   "checkpoint", "fuse"))
 def _rollout(mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, dt, *, regressor, switching, integrator,
-             n_save, save_every, shared_model, checkpoint):
-    f_all = _closed_loop(mech, plant_p, ctrl_p, gains, reference, loads, regressor, switching, shared_model)
+             n_save, save_every, shared_model, checkpoint, fuse):
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
+    env = (mech, plant_p, ctrl_p, gains, reference, loads)
+    maybe_fused = scalarize if fuse else (lambda fn: fn)
 
-    def f(t, q, qd):
-        return f_all(t, q, qd)[0]
+    # the right-hand side and the per-step check run 4 and 1 times a step: fused.  The observation
+    # runs once per saved sample and has many outputs; fused it compiles twice as long and runs
+    # slower (the toggle at B = 1: 111 against 45 µs a step with save_every = 1), so it stays as written.
+    @maybe_fused
+    def rhs(env, t, q, qd):
+        return _closed_loop(*env, regressor, switching, shared_model)(t, q, qd)[0]
 
     def observe(t, q, qd):
-        _, (terms, ctrl, sol, q_d, lam_d) = f_all(t, q, qd)
+        _, (terms, ctrl, sol, q_d, lam_d) = _closed_loop(*env, regressor, switching, shared_model)(t, q, qd)
         U = ctrl.U_m + ctrl.feedback.Phi_c.T @ sol.lam_c
         x = slider_positions(mech, terms.Q, plant_p) if mech.geometry.sliders else jnp.zeros((0,), dtype)
         return dict(t=t, q=q, qd=qd, Q=terms.Q, q_d=q_d, lam=sol.lam, lam_d=lam_d, lam_c=sol.lam_c, U=U,
                     tau=terms.L.T @ U, s1=ctrl.s1, f=-terms.Phi_Q.T @ sol.lam, x=x, friction=sol.friction,
                     normal=sol.normal)
 
+    @maybe_fused
+    def coordinates_and_margin(env, q):
+        mech, plant_p = env[0], env[1]
+        Q = full_coordinates(mech, q, plant_p)
+        return Q, assembly_margin(constraint_jacobian(mech, Q, plant_p), mech.m, length_scale(mech, plant_p))
+
+    def f(t, q, qd):
+        return rhs(env, t, q, qd)
+
     def one_step(carry, _):
         q, qd, k, status, t_status = carry
         t = k * dt
         q_new, qd_new = step(f, t, (q, qd), dt)
-        Q_new = full_coordinates(mech, q_new, plant_p)
-        margin = assembly_margin(constraint_jacobian(mech, Q_new, plant_p), mech.m, length_scale(mech, plant_p))
+        Q_new, margin = coordinates_and_margin(env, q_new)
         finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & jnp.all(jnp.isfinite(Q_new))
         singular = finite & ~(margin > SINGULAR_MARGIN)
         new_status = jnp.where(finite, jnp.where(singular, SINGULAR, OK), NON_FINITE)
@@ -245,6 +259,7 @@ def simulate(
     loads: Loads | None = None,
     controller_params=None,
     checkpoint: bool = False,
+    fuse: bool = True,
 ) -> Trajectory:
     """Simulate the closed loop ``plant + SMC`` from ``(q0, q̇0)`` for ``t_final`` seconds.
 
@@ -265,6 +280,9 @@ def simulate(
             a perfectly known model).  Monte-Carlo studies pass the nominal ones here.
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
+        fuse: evaluate the right-hand side unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`),
+            which XLA fuses and vectorises over a batch (several times faster under ``vmap``, a
+            longer compile); ``False`` runs the array code as written.  Same values to round-off.
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -315,5 +333,6 @@ def simulate(
         mech, plant_p, ctrl_p, gains, reference, loads, q0, qd0, jnp.asarray(dt, dtype),
         regressor=regressor, switching=switching, integrator=integrator, n_save=n_steps // save_every + 1,
         save_every=save_every, shared_model=controller_params is None, checkpoint=checkpoint,
+        fuse=fuse,
     )
     return Trajectory(**out, status=status, t_status=t_status, sliders=mech.geometry.sliders)
