@@ -174,13 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
     tu.add_argument("--objective", default="paper", help="preset: paper (settle fast, no overshoot, small force error, "
                                                            "torque ≤ the paper gains' peak), fast, gentle (default paper)")
-    tu.add_argument("--tune", default="Lambda,K,eps", help="gains to tune, from Lambda,K,eps,alpha_bar (default Lambda,K,eps)")
+    tu.add_argument("--tune", default=None,
+                    help="gains to tune, from Lambda,K,eps,alpha_bar (default Lambda,K,eps; with --robust also alpha_bar, "
+                         "the switching amplitude that fights friction)")
     tu.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
     tu.add_argument("--lr", type=float, default=0.05, help="Adam learning rate in the unconstrained space (default 0.05)")
+    tu.add_argument("--clip", type=float, default=1.0, help="clip the gradient to this global norm before Adam (default 1)")
     tu.add_argument("--torque-limit", type=float, default=None,
                     help="peak |τ| limit [N·m] (default: the peak with the paper's gains on the nominal plant)")
     tu.add_argument("--robust", action="store_true", help="tune over a batch of plants: masses ±20 %%, friction μ ∈ [0, 0.5]")
     tu.add_argument("--batch", type=int, default=16, help="training plants with --robust (default 16)")
+    tu.add_argument("--validation", type=int, default=64,
+                    help="held-out plants (another seed) on which --robust compares paper and tuned gains (default 64)")
     tu.add_argument("--risk", choices=["mean", "cvar"], default="mean", help="batch loss: mean or CVaR (default mean)")
     tu.add_argument("--cvar-alpha", type=float, default=0.2, help="CVaR level: the worst fraction averaged (default 0.2)")
     tu.add_argument("--mode", choices=["auto", "forward", "reverse"], default="auto",
@@ -387,9 +392,7 @@ def _cmd_animate(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    import optax
-
-    from tuning import Objective, tune
+    from tuning import Objective, default_optimizer, tune, validate
 
     from . import metrics
     from ._files import ensure_writable_dir, write_json
@@ -411,11 +414,16 @@ def _cmd_tune(args) -> int:
     objective = Objective.preset(args.objective, torque_limit=limit)
     if not args.lr > 0:
         raise ValueError(f"--lr={args.lr} must be > 0")
+    if not args.clip > 0:
+        raise ValueError(f"--clip={args.clip} must be > 0")
     masses = [k for k in mech.params if k.startswith("m")]
     spread = Spread(relative={k: 0.2 for k in masses}, friction=(0.0, 0.5) if geo.sliders else None) if args.robust else None
     out = ensure_writable_dir(args.out or Path("out") / f"tune-{mech.name}")
-    names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
-    result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optax.adam(args.lr), spread=spread,
+    if args.validation < 1:
+        raise ValueError(f"--validation={args.validation} must be >= 1")
+    default_names = "Lambda,K,eps,alpha_bar" if args.robust else "Lambda,K,eps"
+    names = tuple(n.strip() for n in (args.tune or default_names).split(",") if n.strip())
+    result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=default_optimizer(args.lr, args.clip), spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
                   dt=dt, out_dir=out, resume=args.resume)
     g = result.gains
@@ -423,32 +431,44 @@ def _cmd_tune(args) -> int:
     after = simulate(mech, g, ref, geo.q0, [0.0], args.t_final, dt, save_every=save_every)
     write_json(out / "gains.json", gains)
     comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare else None
+    written = [out / "gains.json", out / "history.json", out / "tuned.png", out / "loss.png"]
+    heldout = None
+    if spread is not None:
+        print(f"held-out validation: {args.validation} plants (seed 1), paper and tuned gains ...", file=sys.stderr)
+        runs = validate.held_out(mech, {"paper gains": paper, "tuned": g}, spread, ref, n=args.validation, seed=1,
+                                 t_final=args.t_final, dt=dt)
+        heldout = validate.compare(runs)
+        validate.envelope_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
+        written.append(out / "heldout_envelope.png")
     write_json(out / "history.json", {"history": result.history, "objective": objective.weights, "torque_limit": limit,
-                                      "before": metrics.summary(before), "after": metrics.summary(after),
-                                      "comparison": comparison})
+                                      "names": list(names), "before": metrics.summary(before),
+                                      "after": metrics.summary(after), "comparison": comparison, "held_out": heldout})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
                  [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": 15.0})
+    validate.loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
-    print(f"tuned {', '.join(f'{k}={v:.4g}' for k, v in gains.items())}")
+    print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v:.4g}' for k, v in gains.items())}")
     print(f"settling (2 %): {b['settling_time_2pct']:.3f} → {a['settling_time_2pct']:.3f} s; overshoot "
           f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m")
-    print(f"wrote {out / 'gains.json'}, {out / 'history.json'}, {out / 'tuned.png'}")
+    if heldout is not None:
+        for label, row in heldout.items():
+            change = "" if label == "paper gains" else " (" + ", ".join(
+                f"{k} {100 * row[f'change_{k}']:+.1f} %" for k in ("settling_time_2pct_final", "peak_torque")
+                if row.get(f"change_{k}") is not None) + ")"
+            print(f"held-out {label}: p95 settling {row['p95_settling_time_2pct']:.3f} s (θ_d band), "
+                  f"{row['p95_settling_time_2pct_final']:.3f} s (final-value band), p95 peak |τ| "
+                  f"{row['p95_peak_torque']:.4g} N·m{change}")
+    print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 
 def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     """Random search and Nelder–Mead with the gradient run's budget; a loss-against-rollouts figure."""
     import jax
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from tuning import compare, make_loss
+    from tuning import compare, make_loss, validate
     from tuning import params as gainparams
     from tuning.optimize import _draws
-
-    from ._files import atomic_path
 
     bounds = gainparams.check(names, None)
     draws = _draws(mech, spread, args.batch if spread is not None else 1, 0)
@@ -464,21 +484,14 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
             "random search": compare.random_search(f, len(names), evaluations, per_eval=per_eval),
             "Nelder-Mead": compare.nelder_mead(f, gainparams.from_gains(result.initial, names, bounds), evaluations,
                                                per_eval=per_eval)}
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    for label, pts in runs.items():
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], label=label)
-    ax.set_xlabel("simulated rollouts")
-    ax.set_ylabel("best loss so far")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out / "loss_vs_rollouts.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    validate.loss_figure(out / "loss_vs_rollouts.png", result.history, f"{mech.name}: equal budget in rollouts", runs)
     best = {k: v[-1][1] for k, v in runs.items()}
     print("best loss at equal budget: " + ", ".join(f"{k} {v:.4g}" for k, v in best.items()))
-    return {"budget_rollouts": budget, "curves": runs, "best": best}
+    target = min(v for k, v in best.items() if not k.startswith("gradient"))
+    reach = {k: next((r for r, v in pts if v <= target), None) for k, pts in runs.items()}
+    print(f"rollouts to reach the best gradient-free loss {target:.4g}: "
+          + ", ".join(f"{k} {'not reached' if r is None else r}" for k, r in reach.items()))
+    return {"budget_rollouts": budget, "curves": runs, "best": best, "target": target, "rollouts_to_reach": reach}
 
 
 def _cmd_reproduce(args) -> int:

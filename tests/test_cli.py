@@ -109,3 +109,17 @@ def test_tune_writes_gains_and_resumes(tmp_path):
     assert main(["tune", "slider_crank", "--steps", "4", "--t-final", "0.5", "--resume", "--out", str(out)]) == 0
     assert len(json.loads((out / "history.json").read_text())["history"]) == 4
     assert main(["tune", "slider_crank", "--tune", "Lambda,mass", "--out", str(tmp_path / "x")]) == 2
+    assert (out / "loss.png").exists() and comparison["target"] == min(comparison["best"]["random search"],
+                                                                      comparison["best"]["Nelder-Mead"])
+
+
+def test_robust_tune_validates_on_held_out_plants(tmp_path, capsys):
+    out = tmp_path / "robust"
+    assert main(["tune", "slider_crank", "--robust", "--batch", "2", "--validation", "4", "--steps", "1",
+                 "--t-final", "0.5", "--out", str(out)]) == 0
+    held = json.loads((out / "history.json").read_text())["held_out"]
+    assert set(held) == {"paper gains", "tuned"} and held["tuned"]["ok"] == 4
+    assert json.loads((out / "history.json").read_text())["names"] == ["Lambda", "K", "eps", "alpha_bar"]
+    assert (out / "heldout_envelope.png").stat().st_size > 10_000
+    assert "held-out tuned: p95 settling" in capsys.readouterr().out
+    assert main(["tune", "slider_crank", "--robust", "--validation", "0", "--out", str(out)]) == 2

@@ -9,7 +9,7 @@ import optax
 import pytest
 
 import jaxmech as jm
-from tuning import Objective, TuningError, make_loss, tune
+from tuning import Objective, TuningError, default_optimizer, make_loss, tune
 from tuning import params as gp
 
 MECH = jm.mechanism("slider_crank")
@@ -65,9 +65,22 @@ def test_resume_is_bit_for_bit(tmp_path):
 
 def test_tuning_improves_the_paper_objective():
     obj = Objective.preset("paper", torque_limit=5.3)
-    res = tune(MECH, obj, REF, steps=12, optimizer=optax.adam(0.05), progress=False, t_final=1.5, dt=1e-3)
-    assert res.history[-1]["loss"] < 0.85 * res.history[0]["loss"]
-    assert [h["rollouts"] for h in res.history] == [4 * (k + 1) for k in range(12)]  # forward mode: 1 + 3 tangents
+    res = tune(MECH, obj, REF, steps=20, progress=False, t_final=1.5, dt=1e-3)  # the default optimiser
+    best = res.history[res.best_step]["loss"]
+    assert best == min(h["loss"] for h in res.history) < 0.85 * res.history[0]["loss"]
+    assert [h["rollouts"] for h in res.history] == [4 * (k + 1) for k in range(20)]  # forward mode: 1 + 3 tangents
+
+
+def test_result_is_the_best_iterate_and_spikes_are_clipped():
+    obj = Objective.preset("paper", torque_limit=5.3)
+    ascent = optax.sgd(-0.5)  # climbs the loss: the best iterate is the first
+    res = tune(MECH, obj, REF, steps=3, optimizer=ascent, progress=False, **KW)
+    assert res.best_step == 0 and res.history[-1]["loss"] > res.history[0]["loss"]
+    assert float(res.gains.Lambda) == pytest.approx(5.0, rel=1e-12) and float(res.gains.eps) == pytest.approx(0.05, rel=1e-12)
+    opt = default_optimizer(0.1, clip=1.0)
+    state = opt.init(jnp.zeros(3))
+    updates, _ = opt.update(jnp.array([1e140, -1e140, 0.0]), state)
+    assert np.all(np.abs(np.asarray(updates)) <= 0.1 + 1e-12)
 
 
 def _nan_after(n):

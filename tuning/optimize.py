@@ -46,6 +46,7 @@ class TuneResult:
     initial: jm.Gains
     history: list = field(default_factory=list)
     z: np.ndarray | None = None
+    best_step: int | None = None
 
 
 def _draws(mech, spread, n, seed):
@@ -95,11 +96,11 @@ def _config_hash(config):
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _save(path, z, opt_state, step, history, config):
+def _save(path, z, opt_state, step, history, config, best):
     leaves = jax.tree_util.tree_leaves(opt_state)
     write_json(path, {"config": config, "hash": _config_hash(config), "step": step, "z": np.asarray(z).tolist(),
                       "opt_state": [{"dtype": str(np.asarray(x).dtype), "value": np.asarray(x).tolist()} for x in leaves],
-                      "history": history})
+                      "history": history, "best": {"loss": best[0], "z": np.asarray(best[1]).tolist()}})
 
 
 def _load(path, config, opt_state_template):
@@ -113,7 +114,8 @@ def _load(path, config, opt_state_template):
         raise TuningError(f"cannot resume from {path}: it was written for another run (differs in: {what})")
     treedef = jax.tree_util.tree_structure(opt_state_template)
     leaves = [jnp.asarray(np.asarray(x["value"], dtype=x["dtype"])) for x in ck["opt_state"]]
-    return jnp.asarray(ck["z"]), jax.tree_util.tree_unflatten(treedef, leaves), ck["step"], ck["history"]
+    best = (ck["best"]["loss"], jnp.asarray(ck["best"]["z"]))
+    return jnp.asarray(ck["z"]), jax.tree_util.tree_unflatten(treedef, leaves), ck["step"], ck["history"], best
 
 
 def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"), bounds=None, init: jm.Gains | None = None,
@@ -121,7 +123,13 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
          batch: int = 16, seed: int = 0, risk: str = "mean", cvar_alpha: float = 0.2, mode: str = "auto",
          t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
          progress: bool = True) -> TuneResult:
-    """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax."""
+    """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax.
+
+    The default optimiser is Adam (learning rate 0.1) after clipping the gradient to norm 1:
+    through a thin boundary layer the exact gradient of a switching law can spike by many orders
+    of magnitude for one step, and unclipped that spike would steer Adam's moments for dozens
+    of steps.  The result holds the iterate with the lowest training loss seen (``best_step``).
+    """
     bounds = gainparams.check(tuple(names), bounds)
     names = tuple(names)
     if risk not in ("mean", "cvar"):
@@ -142,7 +150,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                            cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
     grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
     value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z)))
-    opt = optimizer or optax.adam(0.1)
+    opt = optimizer or default_optimizer()
     z = gainparams.from_gains(init, names, bounds)
     state = opt.init(z)
     config = {"mechanism": mech.name, "params": {k: float(v) for k, v in mech.params.items()},
@@ -153,11 +161,12 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
               "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt}
     config = json.loads(json.dumps(config, default=str))
     history, start = [], 0
+    best = (math.inf, z)
     ck_path = None
     if out_dir is not None:
         ck_path = ensure_writable_dir(out_dir) / "checkpoint.json"
         if resume and ck_path.exists():
-            z, state, start, history = _load(ck_path, config, state)
+            z, state, start, history, best = _load(ck_path, config, state)
         elif resume:
             raise TuningError(f"cannot resume: {ck_path} does not exist")
     rollouts_per_step = draws["mu"].shape[0] * ((len(names) + 1) if mode == "forward" else 3)
@@ -175,6 +184,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step
             history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
                             "gains": {n: float(getattr(gains, n)) for n in names}})
+            if val < best[0]:
+                best = (val, z)
             updates, new_state = opt.update(g, state, z)
             new_z = optax.apply_updates(z, updates)
             if not bool(jnp.all(jnp.isfinite(new_z))):
@@ -187,9 +198,16 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                 print(f"step {step:4d}/{steps}  loss {val:.6g}  |grad| {gnorm:.3g}  {rate:.0f} rollouts/s  "
                       + " ".join(f"{n}={v:.4g}" for n, v in history[-1]["gains"].items()), file=sys.stderr, flush=True)
             if ck_path is not None and (step % checkpoint_every == 0 or step == steps):
-                _save(ck_path, z, state, step, history, config)
+                _save(ck_path, z, state, step, history, config, best)
     except KeyboardInterrupt:
         if ck_path is not None and len(history) == step:
-            _save(ck_path, z, state, step, history, config)
+            _save(ck_path, z, state, step, history, config, best)
         raise
-    return TuneResult(gainparams.to_gains(z, names, bounds, init), init, history, np.asarray(z))
+    best_z = best[1] if math.isfinite(best[0]) else z
+    best_step = next((h["step"] for h in history if h["loss"] == best[0]), None)
+    return TuneResult(gainparams.to_gains(best_z, names, bounds, init), init, history, np.asarray(best_z), best_step)
+
+
+def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.GradientTransformation:
+    """Adam after clipping the gradient's global norm (see :func:`tune`)."""
+    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jaxmech import Gains
 
 TUNABLE = ("Lambda", "K", "eps", "alpha_bar")
-DEFAULT_BOUNDS = {"Lambda": (0.5, 50.0), "K": (0.0, 500.0), "eps": (1e-4, 10.0), "alpha_bar": (1.0, 5.0)}
+DEFAULT_BOUNDS = {"Lambda": (0.5, 50.0), "K": (0.0, 500.0), "eps": (0.01, 10.0), "alpha_bar": (0.1, 10.0)}
 
 
 def check(names, bounds) -> dict:
@@ -47,7 +47,8 @@ def to_gains(z, names, bounds, base: Gains) -> Gains:
     for i, n in enumerate(names):
         lo, hi = bounds[n]
         s = jax.nn.sigmoid(z[i])
-        values[n] = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * s) if _log_scale(n, lo) else lo + (hi - lo) * s
+        v = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * s) if _log_scale(n, lo) else lo + (hi - lo) * s
+        values[n] = jnp.clip(v, lo, hi)  # exp(log hi) can round one ulp past hi
     return Gains(**{**{k: getattr(base, k) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")}, **values})
 
 
