@@ -53,7 +53,7 @@ def timed(fn, repeats):
     return first, float(np.median(times)), float(np.min(times)), float(np.max(times))
 
 
-def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True):
+def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True, fuse=True):
     """A jitted function of a batch of rod/slider masses -> final θ, sharded over ``devices``.
 
     ``nominal_controller``: the controller keeps the nominal model (a robustness study);
@@ -67,7 +67,7 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller
 
     def one(m):
         tr = jm.simulate(mech, gains, ref, q0, jnp.zeros(1, dtype), steps * dt, dt, params={**params, key: m},
-                         save_every=steps, controller_params=params if nominal_controller else None)
+                         save_every=steps, controller_params=params if nominal_controller else None, fuse=fuse)
         return tr.q[-1, 0]
 
     f = jax.vmap(one)
@@ -257,6 +257,86 @@ def horizon_scaling(quick, rows):
         print(f"horizon {steps:7d} steps, B=1: {med:.3f} s = {1e6 * med / steps:.1f} µs/step", flush=True)
 
 
+def fusion_profile(quick, rows):
+    """The profile behind the fused right-hand side: kernels per RK4 stage and throughput, array code against fused."""
+    B, steps = (64, 100) if quick else (1024, 500)
+    for name in ("slider_crank",) if quick else ("slider_crank", "quick_return", "toggle"):
+        mech = jm.mechanism(name)
+        runners = {fuse: batch_runner(mech, steps, DT[name], jax.devices()[:2], nominal_controller=False, fuse=fuse)(B)
+                   for fuse in (False, True)}
+        results = {}
+        for fuse, fn in runners.items():
+            jax.block_until_ready(fn())
+        for _ in range(3):  # interleaved, so that both see the same machine
+            for fuse, fn in runners.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn())
+                results.setdefault(fuse, []).append(time.perf_counter() - t0)
+        one = lambda x, fuse: jm.simulate(mech, GAINS, jm.setpoint(mech.geometry.q_target, 15.0), x,  # noqa: E731
+                                          jnp.zeros(1), 10 * DT[name], DT[name], save_every=10, fuse=fuse).q[-1]
+        for fuse in (False, True):
+            hlo = jax.jit(jax.vmap(lambda x: one(x, fuse))).lower(jnp.ones((B, 1)) * 4.7).compile().as_text()
+            med = float(np.median(results[fuse]))
+            kernels = hlo.count(" fusion(") + hlo.count(" dot(")
+            rows.append({"bench": "fusion", "mechanism": name, "fused": fuse, "batch": B, "steps": steps, "devices": 2,
+                         "median_s": med, "min_s": min(results[fuse]), "max_s": max(results[fuse]),
+                         "sample_steps_per_s": B * steps / med, "kernels_in_program": kernels,
+                         "sine_calls": hlo.count(" sine(") + hlo.count(" cosine(")})
+            print(f"fusion {name:13s} fused={fuse!s:5s}: {B * steps / med / 1e6:7.3f} M sample-steps/s, "
+                  f"{kernels} kernels, {rows[-1]['sine_calls']} scalar sin/cos calls in the program", flush=True)
+        print(f"   fused / array code: {np.median(results[False]) / np.median(results[True]):.2f}x", flush=True)
+
+
+def gradient_memory(quick, rows):
+    """XLA's buffer plan (temporaries) for one gradient of a 3-gain loss over a 10,000-step horizon, B = 64."""
+    if quick:
+        print("memory: skipped in --quick")
+        return
+    steps, B, dt = 10_000, 64, 1e-3
+    mech = jm.mechanism("slider_crank")
+    masses = jnp.linspace(0.8, 1.2, B) * mech.params["m2"]
+
+    def loss(x, checkpoint=False):
+        def one(m2):
+            tr = jm.simulate(mech, jm.Gains(Lambda=x[0], K=x[1], eps=x[2]), jm.setpoint(5.76, 15.0), [4.712], [0.0],
+                             steps * dt, dt, params={"m2": m2}, save_every=10, controller_params=mech.params,
+                             checkpoint=checkpoint)
+            return jnp.mean(tr.t * (tr.q[:, 0] - 5.76) ** 2)
+
+        return jnp.mean(jax.vmap(one)(masses))
+
+    x = jnp.array([5.0, 20.0, 0.05])
+    for label, f in {"forward": loss, "forward_mode_jacfwd": jax.jacfwd(loss), "reverse_mode": jax.grad(loss),
+                     "reverse_checkpointed": jax.grad(lambda x: loss(x, checkpoint=True))}.items():
+        mem = jax.jit(f).lower(x).compile().memory_analysis()
+        temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
+        rows.append({"bench": "memory", "variant": label, "steps": steps, "batch": B, "temp_bytes": temp})
+        print(f"memory {label:22s}: {('n/a' if temp is None else f'{temp / 2**20:.1f} MiB')} of temporaries "
+              f"({steps} steps, B={B})", flush=True)
+
+
+def end_to_end(quick, rows):
+    """Whole CLI commands in fresh processes (compilation included, persistent cache off)."""
+    if quick:
+        print("end_to_end: skipped in --quick")
+        return
+    commands = {"reproduce (defaults)": ["reproduce"], "montecarlo 10,000 samples": ["montecarlo", "slider_crank", "--n",
+                                                                                 "10000", "--friction", "0:0.5",
+                                                                                 "--spread", "m2=0.2,mB=0.2"],
+                "tune 100 steps": ["tune", "slider_crank", "--steps", "100"]}
+    for label, cmd in commands.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, "JAXMECH_CACHE_DIR": os.path.join(tmp, "cache")}
+            t0 = time.perf_counter()
+            p = subprocess.run([sys.executable, "-m", "jaxmech.cli", *cmd, "--out", os.path.join(tmp, "out")],
+                               capture_output=True, text=True, env=env, timeout=3600)
+            seconds = time.perf_counter() - t0
+        if p.returncode:
+            raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-1000:]}")
+        rows.append({"bench": "end_to_end", "variant": label, "command": "jaxmech " + " ".join(cmd), "seconds": seconds})
+        print(f"end_to_end {label:28s}: {seconds:.1f} s", flush=True)
+
+
 def environment():
     cpu = platform.processor() or platform.machine()
     try:
@@ -290,6 +370,15 @@ def markdown(rows, env, quick):
                          f"{r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
         elif b == "compile":
             lines.append(f"| compile | {r['variant']} | {r['first_call_s']:.2f} s first call | compile ≈ {r['compile_s']:.2f} s |")
+        elif b == "fusion":
+            lines.append(f"| fusion | {r['mechanism']} {'fused' if r['fused'] else 'array code'} B={r['batch']} 2 dev | "
+                         f"{r['median_s']:.3f} s | {r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s, "
+                         f"{r['kernels_in_program']} kernels, {r['sine_calls']} scalar sin/cos |")
+        elif b == "memory":
+            temp = "n/a" if r["temp_bytes"] is None else f"{r['temp_bytes'] / 2**20:.1f} MiB"
+            lines.append(f"| memory | {r['variant']} {r['steps']} steps B={r['batch']} | {temp} | XLA temporaries |")
+        elif b == "end_to_end":
+            lines.append(f"| end to end | `{r['command']}` | {r['seconds']:.1f} s | whole command, cold cache |")
         elif b == "horizon":
             lines.append(f"| horizon | {r['steps']} steps B=1 | {r['median_s']:.3f} s | {r['us_per_step']:.1f} µs/step |")
     return "\n".join(lines) + "\n"
@@ -299,10 +388,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes (under two minutes); for smoke tests")
     ap.add_argument("--out", default=str(HERE / "results"), help="results folder (default benchmarks/results)")
-    ap.add_argument("--only", default=None, help="comma-separated subset: forward,baseline,gradient,montecarlo,compile,horizon")
+    ap.add_argument("--only", default=None, help="comma-separated subset: forward,baseline,fusion,gradient,memory,"
+                                                  "montecarlo,compile,horizon,end_to_end")
     args = ap.parse_args(argv)
-    benches = {"forward": forward_throughput, "baseline": baseline_comparison, "gradient": gradient_cost,
-               "montecarlo": montecarlo_overhead, "compile": compile_times, "horizon": horizon_scaling}
+    benches = {"forward": forward_throughput, "baseline": baseline_comparison, "fusion": fusion_profile,
+               "gradient": gradient_cost, "memory": gradient_memory, "montecarlo": montecarlo_overhead,
+               "compile": compile_times, "horizon": horizon_scaling, "end_to_end": end_to_end}
     chosen = args.only.split(",") if args.only else list(benches)
     rows = []
     t0 = time.perf_counter()

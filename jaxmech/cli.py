@@ -68,11 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reproduce", help="reproduce the paper's Figures 5-11 and report which claims hold",
                        description="Simulate the paper's three mechanisms with its gains (Λ = 5, ᾱ = α = 1, λ_d = 15), "
                                    "write the panels of Figures 5-11 as PNG files, metrics.json and report.md (a claims "
-                                   "table).  Takes under a minute on 2 cores.", epilog=EPILOG_UNITS)
+                                   "table).  About a minute and a half on 2 cores with the defaults.", epilog=EPILOG_UNITS)
     r.add_argument("--out", default="reproduce", help="output folder (created if missing; default: ./reproduce)")
     r.add_argument("--draws", type=int, default=32,
                    help="Monte-Carlo draws per mechanism for the robustness section (masses ±20 %%, friction 0-0.5); "
                         "0 skips it, 1000 is the full study (default 32)")
+    r.add_argument("--tune-steps", type=int, default=8,
+                   help="Adam steps per mechanism for the 'tuned against paper gains' section (nominal plant, paper "
+                        "objective; 0 skips it; default 8)")
+    r.add_argument("--tuned", default=None, metavar="DIR",
+                   help="take the tuned gains from DIR/MECH/gains.json (written by `jaxmech tune MECH --out DIR/MECH`) "
+                        "instead of tuning here")
 
     s = sub.add_parser("simulate", help="simulate one mechanism under the SMC and write .npz, .json and a PNG",
                        description="Simulate MECH under the force/motion SMC of the paper (Eq. 15) and write "
@@ -196,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--compare", action="store_true",
                     help="also run random search and Nelder-Mead on the same loss with the same budget in rollouts, "
                          "and plot loss against rollouts (loss_vs_rollouts.png)")
+    tu.add_argument("--compare-budget", type=int, default=None, metavar="ROLLOUTS",
+                    help="rollouts for each gradient-free method with --compare (default: as many as the gradient run "
+                         "used; e.g. 5x that to test whether the gradient gets there with 5x fewer)")
     tu.add_argument("--out", default=None, help="output folder (default ./out/tune-MECH)")
 
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
@@ -414,6 +423,8 @@ def _cmd_tune(args) -> int:
     objective = Objective.preset(args.objective, torque_limit=limit)
     if not args.lr > 0:
         raise ValueError(f"--lr={args.lr} must be > 0")
+    if args.compare_budget is not None and args.compare_budget < 1:
+        raise ValueError(f"--compare-budget={args.compare_budget} must be >= 1")
     if not args.clip > 0:
         raise ValueError(f"--clip={args.clip} must be > 0")
     masses = [k for k in mech.params if k.startswith("m")]
@@ -476,7 +487,7 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     loss, _, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
                            risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None)
     f = jax.jit(loss)
-    budget = result.history[-1]["rollouts"] if result.history else per_eval
+    budget = args.compare_budget or (result.history[-1]["rollouts"] if result.history else per_eval)
     evaluations = max(1, budget // per_eval)
     print(f"gradient-free baselines: {evaluations} loss evaluations each ({budget} rollouts) ...", file=sys.stderr)
     runs = {"gradient (Adam, forward mode)": [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1]))
@@ -497,7 +508,8 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
-    reproduce(args.out, progress=lambda msg: print(msg, file=sys.stderr, flush=True), draws=args.draws)
+    reproduce(args.out, progress=lambda msg: print(msg, file=sys.stderr, flush=True), draws=args.draws,
+              tune_steps=args.tune_steps, tuned_dir=args.tuned)
     return 0
 
 

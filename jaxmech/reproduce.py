@@ -278,13 +278,104 @@ def _robustness(draws: int, progress) -> dict:
     return out
 
 
-def reproduce(out_dir, progress=print, draws: int = 32) -> dict:
+TUNED_NAMES = ("Lambda", "K", "eps")
+TUNE_T_FINAL = 1.5  # past every paper gain's settling time; the tuning runs use ROBUST_DT
+
+
+def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
+    """Gains for the "tuned against paper gains" section: from ``tuned_dir`` or a short nominal tuning run."""
+    import json
+
+    for candidate in ((Path(tuned_dir) / name / "gains.json", Path(tuned_dir) / f"tune-{name}" / "gains.json")
+                      if tuned_dir else ()):
+        if candidate.exists():
+            try:
+                g = json.loads(candidate.read_text())
+                return Gains(**{k: float(g[k]) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")}), str(candidate)
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"cannot read tuned gains {candidate}: {exc}") from None
+    from tuning import Objective, tune  # the tuning package ships with jaxmech
+
+    mech, gains, traj = runs[name]
+    objective = Objective.preset("paper", torque_limit=float(metrics.peak_torque(traj)))
+    progress(f"tuning {name}: {tune_steps} Adam steps on the paper objective (nominal plant, {TUNE_T_FINAL:g} s at "
+             f"dt = {ROBUST_DT[name]:g} s) ...")
+    res = tune(mech, objective, setpoint(mech.geometry.q_target, LAMBDA_D), names=TUNED_NAMES, init=gains,
+               steps=tune_steps, t_final=TUNE_T_FINAL, dt=ROBUST_DT[name], progress=False)
+    return res.gains, (f"best of {tune_steps} steps of `tuning.tune` (paper objective, torque limit = the paper gains' "
+                       f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
+
+
+def _tuned_section(runs, draws, tune_steps, tuned_dir, progress) -> dict:
+    out = {}
+    for name in PAPER_MECHANISMS:
+        t0 = time.perf_counter()
+        mech, paper_gains, paper_traj = runs[name]
+        gains, source = _tuned_gains(name, runs, tune_steps, tuned_dir, progress)
+        case = next(c for c in CASES if c.key == name)
+        traj = simulate(mech, gains, setpoint(mech.geometry.q_target, LAMBDA_D), mech.geometry.q0, [0.0], T_FINAL,
+                        case.dt, save_every=round(SAVE_DT / case.dt))
+        row = {"source": source, "gains": {k: float(getattr(gains, k)) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")},
+               "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
+        if draws:
+            spread = Spread(relative={k: 0.2 for k in MASSES[name]}, friction=(0.0, 0.5))
+            res = monte_carlo(mech, gains, setpoint(mech.geometry.q_target, LAMBDA_D), spread, draws, seed=0,
+                              t_final=T_FINAL, dt=ROBUST_DT[name], save_dt=SAVE_DT)
+            s = res.summary["metrics"]
+            row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
+                             "peak_torque": s["peak_torque"]}
+        row["seconds"] = time.perf_counter() - t0
+        out[name] = row
+    return out
+
+
+def _tuned_report(tuned: dict, robust: dict) -> str:
+    if not tuned:
+        return ""
+    lines = ["## Tuned against paper gains", "",
+             "Each mechanism with the paper's gains and with tuned gains, nominal plant (and, with draws, the robustness "
+             "draws above). Settling: 2 % band around θ_d.", "",
+             "| mechanism | gains (Λ, K, ε, ᾱ) | settle 2 % [s] | overshoot [%] | peak |τ| [N·m] | final |λ−λ_d| [N] | "
+             "robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | source |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def settle(x):
+        return "never" if not np.isfinite(x) else f"{x:.3f}"
+
+    for name, row in tuned.items():
+        for label in ("paper", "tuned"):
+            m = row[label]
+            g = row["gains"] if label == "tuned" else {"Lambda": PAPER["Lambda"], "K": K_CHOSEN, "eps": EPS_CHOSEN,
+                                                          "alpha_bar": PAPER["alpha_bar"]}
+            if label == "paper" and name in robust:
+                rb = (robust[name]["settling_time_2pct_final"]["p95"], robust[name]["peak_torque"]["p95"])
+            elif label == "tuned" and "robust" in row:
+                rb = (row["robust"]["settling_time_2pct_final"]["p95"], row["robust"]["peak_torque"]["p95"])
+            else:
+                rb = None
+            rb_text = ("—", "—") if rb is None else (f"{rb[0]:.3f}", f"{rb[1]:.4g}")
+            lines.append(f"| {name} ({label}) | {g['Lambda']:.4g}, {g['K']:.4g}, {g['eps']:.4g}, {g['alpha_bar']:.4g} | "
+                         f"{settle(m['settling_time_2pct'])} | {100 * m['overshoot']:.2f} | {m['peak_torque']:.4g} | "
+                         f"{m['force_error_final']:.3g} | {rb_text[0]} | {rb_text[1]} | "
+                         f"{'paper' if label == 'paper' else row['source']} |")
+    lines += ["", "`jaxmech reproduce --tuned DIR` takes the gains from `DIR/<mechanism>/gains.json` (as `jaxmech tune "
+              "MECH --out DIR/MECH` writes them, e.g. robustly tuned ones) instead of tuning here.", ""]
+    return "\n".join(lines)
+
+
+def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = 8, tuned_dir=None) -> dict:
     """Run every case, write figures, ``metrics.json`` and ``report.md`` to ``out_dir``; return the metrics.
 
-    ``draws`` plants per mechanism for the robustness section (0 skips it).
+    ``draws`` plants per mechanism for the robustness section (0 skips it).  ``tune_steps``
+    Adam steps per mechanism for the "tuned against paper gains" section (0 skips it unless
+    ``tuned_dir`` holds gains), or gains read from ``tuned_dir/<mechanism>/gains.json``.
     """
     if not (isinstance(draws, int) and draws >= 0):
         raise ValueError(f"draws={draws} must be a non-negative integer")
+    if not (isinstance(tune_steps, int) and tune_steps >= 0):
+        raise ValueError(f"tune_steps={tune_steps} must be a non-negative integer")
+    if tuned_dir is not None and not Path(tuned_dir).is_dir():
+        raise ValueError(f"--tuned {tuned_dir}: no such folder")
     out = ensure_writable_dir(out_dir)
     start = time.perf_counter()
     runs, m = {}, {}
@@ -302,6 +393,7 @@ def reproduce(out_dir, progress=print, draws: int = 32) -> dict:
         progress(f"      settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
                  f"peak |τ| {s['peak_torque']:.3g} N·m  [{time.perf_counter() - t0:.1f} s]")
     robust = _robustness(draws, progress) if draws else {}
+    tuned = _tuned_section(runs, draws, tune_steps, tuned_dir, progress) if (tune_steps or tuned_dir) else {}
     progress("writing figures and animations ...")
     figures = _figures(out, runs)
     for key in ("slider_crank", "quick_return", "toggle"):
@@ -310,10 +402,10 @@ def reproduce(out_dir, progress=print, draws: int = 32) -> dict:
         figures.append(f"motion_{key}.gif")
     claims = _claims(m, runs) + _robust_claims(robust)
     elapsed = time.perf_counter() - start
-    write_json(out / "metrics.json", {"cases": m, "claims": claims, "choices": CHOICES, "robustness": robust,
+    write_json(out / "metrics.json", {"cases": m, "claims": claims, "choices": CHOICES, "robustness": robust, "tuned": tuned,
                                       "gains": {**PAPER, "K": K_CHOSEN, "lambda_d": LAMBDA_D},
                                       "figures": figures, "seconds": elapsed})
-    write_text(out / "report.md", _report(claims, m, CASES, elapsed) + _robust_report(robust, m))
+    write_text(out / "report.md", _report(claims, m, CASES, elapsed) + _robust_report(robust, m) + _tuned_report(tuned, robust))
     held = sum(c["holds"] for c in claims)
     progress(f"done in {elapsed:.1f} s: {held} of {len(claims)} claims hold; see {out / 'report.md'}")
     return {"cases": m, "claims": claims}
