@@ -487,7 +487,8 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     loss, _, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
                            risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None)
     f = jax.jit(loss)
-    budget = args.compare_budget or (result.history[-1]["rollouts"] if result.history else per_eval)
+    budget_gradient = result.history[-1]["rollouts"] if result.history else per_eval
+    budget = args.compare_budget or budget_gradient
     evaluations = max(1, budget // per_eval)
     print(f"gradient-free baselines: {evaluations} loss evaluations each ({budget} rollouts) ...", file=sys.stderr)
     runs = {"gradient (Adam, forward mode)": [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1]))
@@ -497,7 +498,7 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
                                                per_eval=per_eval)}
     validate.loss_figure(out / "loss_vs_rollouts.png", result.history, f"{mech.name}: equal budget in rollouts", runs)
     best = {k: v[-1][1] for k, v in runs.items()}
-    print("best loss at equal budget: " + ", ".join(f"{k} {v:.4g}" for k, v in best.items()))
+    print(f"best loss (gradient {budget_gradient} rollouts, gradient-free {budget} each): " + ", ".join(f"{k} {v:.4g}" for k, v in best.items()))
     target = min(v for k, v in best.items() if not k.startswith("gradient"))
     reach = {k: next((r for r, v in pts if v <= target), None) for k, pts in runs.items()}
     print(f"rollouts to reach the best gradient-free loss {target:.4g}: "

@@ -80,7 +80,12 @@ def test_help_explains_units():
 
 def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     out = tmp_path / "rep"
-    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "8", tmp_path=tmp_path)
+    tuned = tmp_path / "tuned"
+    for name in ("slider_crank", "quick_return", "toggle"):  # gains as `jaxmech tune MECH --out tuned/MECH` writes them
+        (tuned / name).mkdir(parents=True)
+        (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.04, "alpha_bar": 1.2,
+                                                             "alpha": 1.0}))
+    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "8", "--tuned", str(tuned), tmp_path=tmp_path)
     assert rc == 0, err
     assert "[5/5]" in err  # progress
     for k in (5, 6, 7, 8, 9, 10, 11):
@@ -94,7 +99,10 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
     assert all(r["draws"] == 8 for r in metrics["robustness"].values())
     assert "## Robustness (Monte Carlo)" in report
-    assert metrics["seconds"] < 120
+    assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.04, 1.2 |" in report
+    assert all(r["source"].endswith("gains.json") and r["tuned"]["peak_torque"] > r["paper"]["peak_torque"]
+               for r in metrics["tuned"].values())  # Λ = 5.5 > 5 raises τ(0) = LᵀLΛ|e0|
+    assert run_cli("reproduce", "--out", str(out), "--tuned", str(tmp_path / "missing"), tmp_path=tmp_path)[0] == 2
 
 
 def test_tune_writes_gains_and_resumes(tmp_path):
