@@ -193,9 +193,9 @@ def montecarlo_overhead(quick, rows):
     ref = jm.setpoint(5.76, 15.0)
     draws = jm.montecarlo.draw_samples(mech, spread, 0, np.arange(n))
 
-    def one(p):
-        return jm.simulate(mech, GAINS, ref, [4.712], [0.0], t_final, dt, params=p, save_every=5,
-                           controller_params=mech.params).q[-1]
+    def one(p):  # the same trajectory and metrics as monte_carlo computes, without its chunks, checks and statistics
+        return jm.metrics.compute(jm.simulate(mech, GAINS, ref, [4.712], [0.0], t_final, dt, params=p, save_every=5,
+                                              controller_params=mech.params))
 
     plain_fn = jax.jit(jax.vmap(one))
 
