@@ -98,12 +98,6 @@ def _from_scalars(o: np.ndarray, aval) -> jax.Array:
     return jnp.stack(items).reshape(aval.shape)
 
 
-def _literal(v):
-    if isinstance(v, jex_core.Literal):
-        return _obj((), [np.asarray(v.val, v.aval.dtype)[()]])
-    raise TypeError(v)
-
-
 # ---------------------------------------------------------------------------------------
 # The interpreter
 # ---------------------------------------------------------------------------------------
@@ -113,7 +107,7 @@ def _eval_jaxpr(jaxpr, consts, args):
     env = {}
 
     def read(v):
-        return _literal(v) if isinstance(v, jex_core.Literal) else env[v]
+        return _obj((), [np.asarray(v.val, v.aval.dtype)[()]]) if isinstance(v, jex_core.Literal) else env[v]
 
     for v, c in zip(jaxpr.constvars, consts):
         env[v] = _to_scalars(c)
@@ -315,11 +309,6 @@ def _call(key):
     return rule
 
 
-def _custom_jvp(eqn, *ins):
-    closed = eqn.params["call_jaxpr"]
-    return _eval_jaxpr(closed.jaxpr, closed.consts, list(ins))
-
-
 def _scan(eqn, *ins):
     p = eqn.params
     body, length = p["jaxpr"], p["length"]
@@ -400,7 +389,7 @@ _RULES = {
     "jit": _call("jaxpr"),
     "pjit": _call("jaxpr"),
     "closed_call": _call("call_jaxpr"),
-    "custom_jvp_call": _custom_jvp,
+    "custom_jvp_call": _call("call_jaxpr"),  # the primal; derivatives come from differentiating the result
     "custom_vjp_call": _call("call_jaxpr"),
     "scan": _scan,
     "cond": _cond,

@@ -281,8 +281,8 @@ def simulate(
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
         fuse: evaluate the right-hand side unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`),
-            which XLA fuses and vectorises over a batch (several times faster under ``vmap``, a
-            longer compile); ``False`` runs the array code as written.  Same values to round-off.
+            which XLA fuses and vectorises over a batch (3.8–5.7× faster under ``vmap`` at B = 1,024,
+            ``benchmarks/run.py``); ``False`` runs the array code as written.  Same values to round-off.
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
