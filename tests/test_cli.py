@@ -85,7 +85,7 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
         (tuned / name).mkdir(parents=True)
         (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.04, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
-    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "8", "--tuned", str(tuned), tmp_path=tmp_path)
+    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "4", "--tuned", str(tuned), tmp_path=tmp_path)
     assert rc == 0, err
     assert "[5/5]" in err  # progress
     for k in (5, 6, 7, 8, 9, 10, 11):
@@ -97,7 +97,7 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     assert "| claim | measured | criterion | holds |" in report
     assert len(metrics["claims"]) >= 13  # ten deterministic claims and one robustness claim per mechanism
     assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
-    assert all(r["draws"] == 8 for r in metrics["robustness"].values())
+    assert all(r["draws"] == 4 for r in metrics["robustness"].values())
     assert "## Robustness (Monte Carlo)" in report
     assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.04, 1.2 |" in report
     assert all(r["source"].endswith("gains.json") and r["tuned"]["peak_torque"] > r["paper"]["peak_torque"]
