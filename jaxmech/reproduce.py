@@ -260,16 +260,21 @@ MASSES = {"slider_crank": ("m1", "m2", "mB"), "quick_return": ("m1", "m2", "m3",
           "toggle": ("m2", "m3", "m5", "mB", "mC")}
 
 
+def _robust_study(name: str, gains: Gains, draws: int):
+    """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller."""
+    mech = mechanism(name)
+    spread = Spread(relative={k: 0.2 for k in MASSES[name]}, friction=(0.0, 0.5))
+    return monte_carlo(mech, gains, setpoint(mech.geometry.q_target, LAMBDA_D), spread, draws, seed=0,
+                       t_final=T_FINAL, dt=ROBUST_DT[name], save_dt=SAVE_DT)
+
+
 def _robustness(draws: int, progress) -> dict:
-    """The paper's "insensitive to parametric variation": masses ±20 %, friction μ ∈ [0, 0.5], nominal controller."""
+    """The paper's "insensitive to parametric variation" with its gains (see :func:`_robust_study`)."""
     out = {}
     for name in PAPER_MECHANISMS:
-        mech = mechanism(name)
-        spread = Spread(relative={k: 0.2 for k in MASSES[name]}, friction=(0.0, 0.5))
         progress(f"robustness: {draws} draws of {name} (masses ±20 %, μ ∈ [0, 0.5]), dt = {ROBUST_DT[name]:g} s ...")
         t0 = time.perf_counter()
-        res = monte_carlo(mech, Gains(K=K_CHOSEN, eps=EPS_CHOSEN, **PAPER), setpoint(mech.geometry.q_target, LAMBDA_D),
-                          spread, draws, seed=0, t_final=T_FINAL, dt=ROBUST_DT[name], save_dt=SAVE_DT)
+        res = _robust_study(name, Gains(K=K_CHOSEN, eps=EPS_CHOSEN, **PAPER), draws)
         s = res.summary["metrics"]
         out[name] = {"draws": draws, "ok": res.summary["ok"], "failed": res.summary["failed"], "dt": ROBUST_DT[name],
                      "settling_time_2pct_final": s["settling_time_2pct_final"], "settling_time_5pct": s["settling_time_5pct"],
@@ -318,9 +323,7 @@ def _tuned_section(runs, draws, tune_steps, tuned_dir, progress) -> dict:
         row = {"source": source, "gains": {k: float(getattr(gains, k)) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")},
                "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
         if draws:
-            spread = Spread(relative={k: 0.2 for k in MASSES[name]}, friction=(0.0, 0.5))
-            res = monte_carlo(mech, gains, setpoint(mech.geometry.q_target, LAMBDA_D), spread, draws, seed=0,
-                              t_final=T_FINAL, dt=ROBUST_DT[name], save_dt=SAVE_DT)
+            res = _robust_study(name, gains, draws)
             s = res.summary["metrics"]
             row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
                              "peak_torque": s["peak_torque"]}
