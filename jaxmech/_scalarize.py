@@ -213,12 +213,14 @@ _ELEMENTWISE = {
 }
 
 
-def _add(a, b):
-    return _apply(lax.add_p, None, [a, b], np.result_type(*(np.asarray(x).dtype if _is_const(x) else x.dtype for x in (a, b))))
+def _binary(prim):
+    def op(a, b):
+        return _apply(prim, None, [a, b], np.result_type(*(np.asarray(x).dtype if _is_const(x) else x.dtype for x in (a, b))))
+
+    return op
 
 
-def _mul(a, b):
-    return _apply(lax.mul_p, None, [a, b], np.result_type(*(np.asarray(x).dtype if _is_const(x) else x.dtype for x in (a, b))))
+_add, _mul = _binary(lax.add_p), _binary(lax.mul_p)
 
 
 def _sum(items, dtype):
