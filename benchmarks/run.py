@@ -166,9 +166,10 @@ def gradient_cost(quick, rows):
         return jnp.mean(jax.vmap(one)(masses))
 
     x = jnp.array([5.0, 20.0, 0.05])
-    variants = {"forward": jax.jit(loss), "forward_mode_jacfwd": jax.jit(jax.jacfwd(loss)),
-                "reverse_mode": jax.jit(jax.grad(loss)),
-                "reverse_checkpointed": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))}
+    variants = {"forward": jax.jit(loss), "forward_mode_jacfwd": jax.jit(jax.jacfwd(loss))}
+    if not quick:  # compiling reverse mode through the unrolled scalar code takes ~20 s each
+        variants.update({"reverse_mode": jax.jit(jax.grad(loss)),
+                         "reverse_checkpointed": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))})
     g_ref = None
     base = None
     for k, f in variants.items():

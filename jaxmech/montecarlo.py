@@ -26,6 +26,7 @@ spreads must be ``< 1``; a normal draw that comes out ``≤ 0`` is *rejected* an
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -203,13 +204,19 @@ def _progress_bar(done, total, rate, stream=sys.stderr):
     stream.flush()
 
 
-def _chunk_function(mech, gains, reference, q0, qd0, t_final, dt, save_every, integrator, switching, regressor,
-                    spread, mesh, envelope_stride):
-    nominal = mech.params
-    has_friction = spread.friction is not None
-    has_force = spread.slider_force is not None
+@functools.lru_cache(maxsize=16)
+def _chunk_function(geometry, formulation, nominal_items, t_final, dt, save_every, integrator, switching, regressor, has_friction,
+                    has_force, mesh, envelope_stride):
+    """The jitted (and sharded) chunk runner for one static configuration.
 
-    def one(params, mu, dq0, force):
+    Gains, reference and initial state are traced arguments, so studies that differ only in
+    them (the paper's and the tuned gains, say) share one compilation.  The nominal parameters
+    (``nominal_items``, sorted ``(name, value)`` pairs) stay constants the trace can fold.
+    """
+    nominal = dict(nominal_items)
+    mech = Mechanism(geometry, formulation, nominal)
+
+    def one(gains, reference, q0, qd0, params, mu, dq0, force):
         p = {**nominal, **params}
         loads = None
         if has_friction or has_force:
@@ -218,15 +225,16 @@ def _chunk_function(mech, gains, reference, q0, qd0, t_final, dt, save_every, in
         traj = simulate(mech, gains, reference, q_start, qd0, t_final, dt, params=p, regressor=regressor,
                         switching=switching, integrator=integrator, save_every=save_every, loads=loads,
                         controller_params=nominal)
-        assembles = jnp.asarray(mech.geometry.assembles(q_start, p), bool) & jnp.all(jnp.isfinite(traj.Q[0]))
+        assembles = jnp.asarray(geometry.assembles(q_start, p), bool) & jnp.all(jnp.isfinite(traj.Q[0]))
         status = jnp.where(assembles, traj.status, 3)
         t_status = jnp.where(assembles, traj.t_status, 0.0)
         env = slice(None, None, envelope_stride)
         return (_metrics.compute(traj), status, t_status, traj.q[env, 0], traj.tau[env, 0], traj.lam[env], q_start)
 
-    batched = jax.vmap(one)
+    batched = jax.vmap(one, in_axes=(None,) * 4 + (0,) * 4)
     if mesh.devices.size > 1:
-        batched = jax.shard_map(batched, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False)
+        batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 4 + (P("batch"),) * 4, out_specs=P("batch"),
+                                check_vma=False)
     return jax.jit(batched)
 
 
@@ -298,8 +306,11 @@ def monte_carlo(
         chunk_dir = _prepare_resume(Path(out_dir), config)
         chunk_size = config["chunk_size"]
 
-    run_chunk = _chunk_function(mech, gains, reference, jnp.asarray(q0), jnp.asarray(qd0), t_final, dt, save_every,
-                                integrator, switching, regressor, spread, mesh, envelope_stride)
+    run_chunk = _chunk_function(mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
+                                t_final, dt, save_every, integrator, switching, regressor,
+                                spread.friction is not None, spread.slider_force is not None, mesh, envelope_stride)
+    # shared by every sample: host values, replicated over the mesh (on every process alike)
+    shared = jax.tree_util.tree_map(np.asarray, (gains, reference, q0, qd0))
     sharding = NamedSharding(mesh, P("batch"))
     pieces = []
     start, done = time.perf_counter(), 0
@@ -315,7 +326,7 @@ def monte_carlo(
             args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
             if n_dev > 1:
                 args = _to_global(args, sharding)
-            mets, status, t_status, theta, tau, lam, q_start = _to_host(run_chunk(*args))
+            mets, status, t_status, theta, tau, lam, q_start = _to_host(run_chunk(*shared, *args))
             keep = slice(0, idx.size)
             piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
                      "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
