@@ -184,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="gains to tune, from Lambda,K,eps,alpha_bar (default Lambda,K,eps; with --robust also alpha_bar, "
                          "the switching amplitude that fights friction)")
     tu.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
+    tu.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam",
+                    help="adam: Adam after gradient clipping (--lr, --clip); lbfgs: optax L-BFGS with a backtracking line "
+                         "search on the loss (its trials count as rollouts; ignores --lr and --clip) (default adam)")
     tu.add_argument("--lr", type=float, default=0.05, help="Adam learning rate in the unconstrained space (default 0.05)")
     tu.add_argument("--clip", type=float, default=1.0, help="clip the gradient to this global norm before Adam (default 1)")
     tu.add_argument("--torque-limit", type=float, default=None,
@@ -401,7 +404,7 @@ def _cmd_animate(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    from tuning import Objective, default_optimizer, tune, validate
+    from tuning import Objective, default_optimizer, lbfgs_optimizer, tune, validate
 
     from . import metrics
     from ._files import ensure_writable_dir, write_json
@@ -434,7 +437,8 @@ def _cmd_tune(args) -> int:
         raise ValueError(f"--validation={args.validation} must be >= 1")
     default_names = "Lambda,K,eps,alpha_bar" if args.robust else "Lambda,K,eps"
     names = tuple(n.strip() for n in (args.tune or default_names).split(",") if n.strip())
-    result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=default_optimizer(args.lr, args.clip), spread=spread,
+    optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
+    result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optimizer, spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
                   dt=dt, out_dir=out, resume=args.resume)
     g = result.gains
@@ -491,8 +495,8 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     budget = args.compare_budget or budget_gradient
     evaluations = max(1, budget // per_eval)
     print(f"gradient-free baselines: {evaluations} loss evaluations each ({budget} rollouts) ...", file=sys.stderr)
-    runs = {"gradient (Adam, forward mode)": [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1]))
-                                              for k, h in enumerate(result.history)],
+    label = f"gradient ({'L-BFGS' if args.optimizer == 'lbfgs' else 'Adam'}, {result.mode} mode)"
+    runs = {label: [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1])) for k, h in enumerate(result.history)],
             "random search": compare.random_search(f, len(names), evaluations, per_eval=per_eval),
             "Nelder-Mead": compare.nelder_mead(f, gainparams.from_gains(result.initial, names, bounds), evaluations,
                                                per_eval=per_eval)}

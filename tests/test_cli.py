@@ -124,7 +124,9 @@ def test_tune_writes_gains_and_resumes(tmp_path):
 def test_robust_tune_validates_on_held_out_plants(tmp_path, capsys):
     out = tmp_path / "robust"
     assert main(["tune", "slider_crank", "--robust", "--batch", "2", "--validation", "4", "--steps", "1",
-                 "--t-final", "0.5", "--out", str(out)]) == 0
+                 "--t-final", "0.5", "--optimizer", "lbfgs", "--out", str(out)]) == 0
+    (step,) = json.loads((out / "history.json").read_text())["history"]
+    assert step["rollouts"] >= 2 * (4 + 1 + 1)  # 2 plants x (a 4-gain forward-mode gradient + at least one line-search trial)
     held = json.loads((out / "history.json").read_text())["held_out"]
     assert set(held) == {"paper gains", "tuned"} and held["tuned"]["ok"] == 4
     assert json.loads((out / "history.json").read_text())["names"] == ["Lambda", "K", "eps", "alpha_bar"]

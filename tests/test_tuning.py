@@ -9,7 +9,7 @@ import optax
 import pytest
 
 import jaxmech as jm
-from tuning import Objective, TuningError, default_optimizer, make_loss, tune
+from tuning import Objective, TuningError, default_optimizer, lbfgs_optimizer, make_loss, tune
 from tuning import params as gp
 
 MECH = jm.mechanism("slider_crank")
@@ -69,6 +69,22 @@ def test_tuning_improves_the_paper_objective():
     best = res.history[res.best_step]["loss"]
     assert best == min(h["loss"] for h in res.history) < 0.85 * res.history[0]["loss"]
     assert [h["rollouts"] for h in res.history] == [4 * (k + 1) for k in range(20)]  # forward mode: 1 + 3 tangents
+
+
+def test_lbfgs_descends_and_counts_its_line_search(tmp_path):
+    obj = Objective.preset("paper", torque_limit=5.3)
+    res = tune(MECH, obj, REF, steps=4, optimizer=lbfgs_optimizer(), progress=False, out_dir=tmp_path / "a",
+               checkpoint_every=2, **KW)
+    losses = [h["loss"] for h in res.history]
+    assert all(b < a for a, b in zip(losses, losses[1:]))  # Armijo: every accepted step decreases the loss
+    spent = np.diff([0] + [h["rollouts"] for h in res.history])
+    assert np.all(spent >= 4 + 1)  # a forward-mode gradient (1 + 3 tangents) plus at least one trial step
+    tune(MECH, obj, REF, steps=2, optimizer=lbfgs_optimizer(), progress=False, out_dir=tmp_path / "b", checkpoint_every=2,
+         **KW)
+    resumed = tune(MECH, obj, REF, steps=4, optimizer=lbfgs_optimizer(), progress=False, out_dir=tmp_path / "b",
+                   resume=True, checkpoint_every=2, **KW)
+    np.testing.assert_array_equal(res.z, resumed.z)  # the L-BFGS memory survives the checkpoint
+    assert res.history == resumed.history
 
 
 def test_result_is_the_best_iterate_and_spikes_are_clipped():

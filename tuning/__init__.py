@@ -5,8 +5,8 @@
 """
 
 from .objective import PRESETS, TERMS, Objective
-from .optimize import TuneResult, TuningError, default_optimizer, make_loss, tune
+from .optimize import TuneResult, TuningError, default_optimizer, lbfgs_optimizer, make_loss, tune
 from .params import DEFAULT_BOUNDS, TUNABLE
 
-__all__ = ["DEFAULT_BOUNDS", "PRESETS", "TERMS", "TUNABLE", "Objective", "TuneResult", "TuningError", "default_optimizer", "make_loss",
-           "tune"]
+__all__ = ["DEFAULT_BOUNDS", "PRESETS", "TERMS", "TUNABLE", "Objective", "TuneResult", "TuningError", "default_optimizer",
+           "lbfgs_optimizer", "make_loss", "tune"]

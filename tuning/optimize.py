@@ -47,6 +47,7 @@ class TuneResult:
     history: list = field(default_factory=list)
     z: np.ndarray | None = None
     best_step: int | None = None
+    mode: str = "forward"  # how the gradients were taken: "forward" or "reverse"
 
 
 def _draws(mech, spread, n, seed):
@@ -151,6 +152,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
     value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z)))
     opt = optimizer or default_optimizer()
+    if isinstance(opt, optax.GradientTransformationExtraArgs):  # line searches (optax.lbfgs) call the loss themselves
+        update = jax.jit(lambda g, state, z, val: opt.update(g, state, z, value=val, grad=g, value_fn=loss))
+    else:
+        update = jax.jit(lambda g, state, z, val: opt.update(g, state, z))
     z = gainparams.from_gains(init, names, bounds)
     state = opt.init(z)
     config = {"mechanism": mech.name, "params": {k: float(v) for k, v in mech.params.items()},
@@ -169,8 +174,9 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             z, state, start, history, best = _load(ck_path, config, state)
         elif resume:
             raise TuningError(f"cannot resume: {ck_path} does not exist")
-    rollouts_per_step = draws["mu"].shape[0] * ((len(names) + 1) if mode == "forward" else 3)
-    t0 = time.perf_counter()
+    batch_size = draws["mu"].shape[0]
+    rollouts_per_step = batch_size * ((len(names) + 1) if mode == "forward" else 3)
+    t0, rollouts0 = time.perf_counter(), (history[-1]["rollouts"] if history else 0)
     step = start
     try:
         while step < steps:
@@ -181,20 +187,21 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                 raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
             gains = gainparams.to_gains(z, names, bounds, init)
-            rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step
-            history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
-                            "gains": {n: float(getattr(gains, n)) for n in names}})
             if val < best[0]:
                 best = (val, z)
-            updates, new_state = opt.update(g, state, z)
+            updates, new_state = update(g, state, z, val)
             new_z = optax.apply_updates(z, updates)
+            rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step \
+                + batch_size * _line_search_evaluations(new_state)
+            history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
+                            "gains": {n: float(getattr(gains, n)) for n in names}})
             if not bool(jnp.all(jnp.isfinite(new_z))):
                 raise TuningError(f"non-finite gains after the update of step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
             z, state = new_z, new_state
             step += 1
             if progress:
-                rate = (step - start) * rollouts_per_step / (time.perf_counter() - t0)
+                rate = (history[-1]["rollouts"] - rollouts0) / (time.perf_counter() - t0)
                 print(f"step {step:4d}/{steps}  loss {val:.6g}  |grad| {gnorm:.3g}  {rate:.0f} rollouts/s  "
                       + " ".join(f"{n}={v:.4g}" for n, v in history[-1]["gains"].items()), file=sys.stderr, flush=True)
             if ck_path is not None and (step % checkpoint_every == 0 or step == steps):
@@ -205,9 +212,34 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         raise
     best_z = best[1] if math.isfinite(best[0]) else z
     best_step = next((h["step"] for h in history if h["loss"] == best[0]), None)
-    return TuneResult(gainparams.to_gains(best_z, names, bounds, init), init, history, np.asarray(best_z), best_step)
+    return TuneResult(gainparams.to_gains(best_z, names, bounds, init), init, history, np.asarray(best_z), best_step, mode)
 
 
 def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.GradientTransformation:
     """Adam after clipping the gradient's global norm (see :func:`tune`)."""
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+
+
+def lbfgs_optimizer(memory_size: int = 10, max_backtracking_steps: int = 12) -> optax.GradientTransformationExtraArgs:
+    """``optax.lbfgs`` with a backtracking (Armijo) line search that evaluates only the loss.
+
+    optax's default zoom line search evaluates the gradient at every trial step by reverse
+    mode; backtracking needs only loss values, one batch of rollouts each (halving the step
+    from 1), so a step costs one forward-mode gradient plus the trials, all counted in
+    ``history[i]["rollouts"]``.
+    """
+    search = optax.scale_by_backtracking_linesearch(max_backtracking_steps=max_backtracking_steps, decrease_factor=0.5,
+                                                    max_learning_rate=1.0, store_grad=False)
+    return optax.lbfgs(memory_size=memory_size, linesearch=search)
+
+
+def _line_search_evaluations(state) -> int:
+    """Loss evaluations the optimiser's line search made in its last update (0 without one).
+
+    A zoom line search (store_grad) also evaluates the gradient, by reverse mode: counted as 3.
+    """
+    n = optax.tree_utils.tree_get(state, "num_linesearch_steps", default=None)
+    if n is None:
+        return 0
+    per_evaluation = 1 if optax.tree_utils.tree_get(state, "grad", default=None) is None else 3
+    return int(n) * per_evaluation
