@@ -179,10 +179,13 @@ def build_parser() -> argparse.ArgumentParser:
                                     "on Ctrl-C; --resume continues bit-for-bit).", epilog=EPILOG_UNITS)
     tu.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
     tu.add_argument("--objective", default="paper", help="preset: paper (settle fast, no overshoot, small force error, "
-                                                           "torque ≤ the paper gains' peak), fast, gentle (default paper)")
+                                                           "torque ≤ the paper gains' peak), robust (settle fast to wherever "
+                                                           "friction stops it, end near θ_d; for --robust with friction), "
+                                                           "fast, gentle (default paper)")
     tu.add_argument("--tune", default=None,
-                    help="gains to tune, from Lambda,K,eps,alpha_bar (default Lambda,K,eps; with --robust also alpha_bar, "
-                         "the switching amplitude that fights friction)")
+                    help="values to tune, from Lambda,K,eps,alpha_bar,move_time (default Lambda,K,eps; with --robust also "
+                         "alpha_bar, the switching amplitude that fights friction). move_time [s] turns the step to θ_d "
+                         "into a minimum-jerk move of that duration (a reference prefilter; written to reference.json)")
     tu.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
     tu.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam",
                     help="adam: Adam after gradient clipping (--lr, --clip); lbfgs: optax L-BFGS with a backtracking line "
@@ -404,6 +407,8 @@ def _cmd_animate(args) -> int:
 
 
 def _cmd_tune(args) -> int:
+    import numpy as np
+
     from tuning import Objective, default_optimizer, lbfgs_optimizer, tune, validate
 
     from . import metrics
@@ -443,14 +448,21 @@ def _cmd_tune(args) -> int:
                   dt=dt, out_dir=out, resume=args.resume)
     g = result.gains
     gains = {k: float(getattr(g, k)) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")}
-    after = simulate(mech, g, ref, geo.q0, [0.0], args.t_final, dt, save_every=save_every)
+    after = simulate(mech, g, result.reference, geo.q0, [0.0], args.t_final, dt, save_every=save_every)
     write_json(out / "gains.json", gains)
+    written = [out / "gains.json"]
+    if "move_time" in names:  # the tuned gains go with a shaped reference
+        r = result.reference
+        write_json(out / "reference.json", {"kind": r.kind, "q_start": np.asarray(r.q_start).tolist(),
+                                            "q_end": np.asarray(r.q_end).tolist(), "duration": float(r.duration),
+                                            "lambda_d": np.asarray(r.lambda_d).tolist()})
+        written.append(out / "reference.json")
     comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare else None
-    written = [out / "gains.json", out / "history.json", out / "tuned.png", out / "loss.png"]
+    written += [out / "history.json", out / "tuned.png", out / "loss.png"]
     heldout = None
     if spread is not None:
         print(f"held-out validation: {args.validation} plants (seed 1), paper and tuned gains ...", file=sys.stderr)
-        runs = validate.held_out(mech, {"paper gains": paper, "tuned": g}, spread, ref, n=args.validation, seed=1,
+        runs = validate.held_out(mech, {"paper gains": paper, "tuned": (g, result.reference)}, spread, ref, n=args.validation, seed=1,
                                  t_final=args.t_final, dt=dt)
         heldout = validate.compare(runs)
         validate.envelope_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
@@ -462,7 +474,8 @@ def _cmd_tune(args) -> int:
                  [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": 15.0})
     validate.loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
-    print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v:.4g}' for k, v in gains.items())}")
+    move = f", move_time={float(result.reference.duration):.4g} s" if "move_time" in names else ""
+    print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v:.4g}' for k, v in gains.items())}{move}")
     print(f"settling (2 %): {b['settling_time_2pct']:.3f} → {a['settling_time_2pct']:.3f} s; overshoot "
           f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m")
     if heldout is not None:
@@ -488,18 +501,18 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     bounds = gainparams.check(names, None)
     draws = _draws(mech, spread, args.batch if spread is not None else 1, 0)
     per_eval = int(draws["mu"].shape[0])
-    loss, _, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
+    loss, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
                            risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None)
     f = jax.jit(loss)
     budget_gradient = result.history[-1]["rollouts"] if result.history else per_eval
     budget = args.compare_budget or budget_gradient
     evaluations = max(1, budget // per_eval)
     print(f"gradient-free baselines: {evaluations} loss evaluations each ({budget} rollouts) ...", file=sys.stderr)
+    z0 = gainparams.from_gains(result.initial, names, bounds, result.history[0]["gains"].get("move_time") if result.history else None)
     label = f"gradient ({'L-BFGS' if args.optimizer == 'lbfgs' else 'Adam'}, {result.mode} mode)"
     runs = {label: [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1])) for k, h in enumerate(result.history)],
             "random search": compare.random_search(f, len(names), evaluations, per_eval=per_eval),
-            "Nelder-Mead": compare.nelder_mead(f, gainparams.from_gains(result.initial, names, bounds), evaluations,
-                                               per_eval=per_eval)}
+            "Nelder-Mead": compare.nelder_mead(f, z0, evaluations, per_eval=per_eval)}
     validate.loss_figure(out / "loss_vs_rollouts.png", result.history, f"{mech.name}: equal budget in rollouts", runs)
     best = {k: v[-1][1] for k, v in runs.items()}
     print(f"best loss (gradient {budget_gradient} rollouts, gradient-free {budget} each): " + ", ".join(f"{k} {v:.4g}" for k, v in best.items()))

@@ -25,8 +25,8 @@ def test_gradients_match_central_differences():
     obj = Objective(weights={"settling": 1.0, "itse": 1.0, "force_error": 0.1, "effort": 1e-3})
     z0 = gp.from_gains(jm.Gains(Lambda=5.0, K=20.0, eps=0.5), NAMES, BOUNDS)
     batch = {"params": draws["params"], "mu": draws["mu"]}
-    loss, _, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, **KW)
-    loss_ck, _, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, checkpoint=True, **KW)
+    loss, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, **KW)
+    loss_ck, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, checkpoint=True, **KW)
     g_fwd = jax.jit(jax.jacfwd(loss))(z0)
     g_rev = jax.jit(jax.grad(loss_ck))(z0)  # reverse mode through the checkpointed scan
     f = jax.jit(loss)

@@ -5,6 +5,9 @@ With ``e(t) = q(t) − q_d(t_end)``, the step ``Δ = q_d(t_end) − q(0)``, samp
 
 * ``settling``  soft time outside the ±band·|Δ| band: ``Σ_k h σ((|e_k| − b|Δ|)/(w|Δ|))`` [s]
   (equals the settling time for a response that leaves the band once; ``w`` = ``smooth``)
+* ``settling_final`` the same around the run's own final value ``q(t_end)`` instead of
+  ``q_d`` [s]: the time still moving, which keeps a signal when friction leaves an offset
+  outside the set-point band (pair it with ``steady_state`` so that stopping early does not pay)
 * ``itse``      time-weighted squared error ``Σ_k h t_k (e_k/Δ)²`` [s²]
 * ``overshoot`` ``Σ_k h relu((q_k − q_d)·sgn Δ / |Δ|)² / t_end`` [-] (zero without overshoot)
 * ``steady_state`` ``(e_end/Δ)²`` [-]
@@ -22,11 +25,13 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 
-TERMS = ("settling", "itse", "overshoot", "steady_state", "force_error", "effort", "chattering", "torque_limit")
+TERMS = ("settling", "settling_final", "itse", "overshoot", "steady_state", "force_error", "effort", "chattering", "torque_limit")
 
 PRESETS = {
     # the paper's objective: settle fast, no overshoot, small force error, bounded torque
     "paper": {"settling": 1.0, "overshoot": 50.0, "force_error": 0.1, "torque_limit": 1.0},
+    # for plant batches with friction: settle (to wherever friction lets it stop) fast, end near q_d
+    "robust": {"settling_final": 1.0, "steady_state": 100.0, "overshoot": 50.0, "force_error": 0.1, "torque_limit": 1.0},
     "fast": {"settling": 1.0, "itse": 1.0},
     "gentle": {"settling": 1.0, "effort": 0.01, "chattering": 0.01},
 }
@@ -39,8 +44,10 @@ def _terms(traj, band, smooth, torque_limit):
     step = target - traj.q[..., 0, 0]
     e = traj.q[..., :, 0] - target[..., None]
     absstep = jnp.abs(step)[..., None]
+    soft_outside = lambda err: h * jnp.sum(jax.nn.sigmoid((jnp.abs(err) - band * absstep) / (smooth * absstep)), axis=-1)  # noqa: E731
     out = {
-        "settling": h * jnp.sum(jax.nn.sigmoid((jnp.abs(e) - band * absstep) / (smooth * absstep)), axis=-1),
+        "settling": soft_outside(e),
+        "settling_final": soft_outside(traj.q[..., :, 0] - traj.q[..., -1:, 0]),
         "itse": h * jnp.sum(t * (e / absstep) ** 2, axis=-1),
         "overshoot": h * jnp.sum(jax.nn.relu(e * jnp.sign(step)[..., None] / absstep) ** 2, axis=-1) / t[..., -1],
         "steady_state": (e[..., -1] / jnp.abs(step)) ** 2,

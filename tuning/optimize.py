@@ -6,7 +6,7 @@ The loss is an :class:`~tuning.objective.Objective` of the closed-loop trajector
 :class:`jaxmech.Spread`; the controller keeps the nominal model.  Gradients run end to
 end through the integrator: forward mode (``jax.jacfwd``) for a handful of gains,
 reverse mode with a ``jax.checkpoint`` per step for many (``mode="auto"`` picks forward
-for up to 4 gains).
+for up to 8 values: a forward-mode gradient costs ``n + 1`` rollouts, reverse mode ~10 measured).
 
 Checkpoints (``checkpoint.json``: iterate, optimiser state, history, configuration) are
 written atomically every ``checkpoint_every`` steps and on Ctrl-C; ``resume=True``
@@ -48,6 +48,7 @@ class TuneResult:
     z: np.ndarray | None = None
     best_step: int | None = None
     mode: str = "forward"  # how the gradients were taken: "forward" or "reverse"
+    reference: object = None  # the reference the tuned gains go with (the given one unless move_time was tuned)
 
 
 def _draws(mech, spread, n, seed):
@@ -59,7 +60,12 @@ def _draws(mech, spread, n, seed):
 
 def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
               risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False):
-    """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable."""
+    """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable.
+
+    ``z`` holds ``names`` in the unconstrained space of :mod:`tuning.params`; the other gains
+    are ``base``'s.  With ``move_time`` among ``names``, ``reference`` (a set-point) becomes a
+    minimum-jerk move to it from ``q0``.
+    """
     nominal = mech.params
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
     n_steps = round(t_final / dt)
@@ -67,16 +73,15 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
     while n_steps % save_every:
         save_every -= 1
 
-    def one(gains, p, mu):
+    def one(gains, ref, p, mu):
         loads = jm.Loads(coulomb=mu) if friction else None
-        tr = jm.simulate(mech, gains, reference, q0, jnp.zeros_like(q0), t_final, dt, params={**nominal, **p},
-                         save_every=save_every, loads=loads, controller_params=nominal, checkpoint=checkpoint)
-        return tr
+        return jm.simulate(mech, gains, ref, q0, jnp.zeros_like(q0), t_final, dt, params={**nominal, **p},
+                           save_every=save_every, loads=loads, controller_params=nominal, checkpoint=checkpoint)
 
     def per_sample(z):
         g = gainparams.to_gains(z, names, bounds, base)
-        return jax.vmap(lambda p, mu: objective(one(g, p, mu)), in_axes=(0, 0))(draws["params"], draws["mu"]) \
-            if draws["params"] else jax.vmap(lambda mu: objective(one(g, {}, mu)))(draws["mu"])
+        ref = gainparams.to_reference(z, names, bounds, reference, q0)
+        return jax.vmap(lambda p, mu: objective(one(g, ref, p, mu)))(draws["params"], draws["mu"])
 
     def loss(z):
         v = per_sample(z)
@@ -85,12 +90,7 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
         k = max(1, math.ceil(cvar_alpha * v.shape[0]))
         return jnp.mean(jnp.sort(v)[-k:])
 
-    def trajectories(gains):
-        if draws["params"]:
-            return jax.vmap(lambda p, mu: one(gains, p, mu))(draws["params"], draws["mu"])
-        return jax.vmap(lambda mu: one(gains, {}, mu))(draws["mu"])
-
-    return loss, per_sample, trajectories
+    return loss, per_sample
 
 
 def _config_hash(config):
@@ -123,8 +123,12 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
          steps: int = 60, optimizer: optax.GradientTransformation | None = None, spread: jm.Spread | None = None,
          batch: int = 16, seed: int = 0, risk: str = "mean", cvar_alpha: float = 0.2, mode: str = "auto",
          t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
-         progress: bool = True) -> TuneResult:
+         progress: bool = True, move_time: float | None = None) -> TuneResult:
     """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax.
+
+    ``names`` are gains of :class:`jaxmech.Gains` and optionally ``move_time`` (start value
+    ``move_time``, default :data:`tuning.params.MOVE_TIME_INIT`), which turns the set-point
+    ``reference`` into a minimum-jerk move of that duration (``TuneResult.reference``).
 
     The default optimiser is Adam (learning rate 0.1) after clipping the gradient to norm 1:
     through a thin boundary layer the exact gradient of a switching law can spike by many orders
@@ -144,10 +148,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     if spread is not None:
         jm.montecarlo.validate_spread(spread, mech)
     init = init or jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
-    mode = ("forward" if len(names) <= 4 else "reverse") if mode == "auto" else mode
+    mode = ("forward" if len(names) <= 8 else "reverse") if mode == "auto" else mode
     draws = _draws(mech, spread, batch if spread is not None else 1, seed)
     friction = spread is not None and spread.friction is not None
-    loss, _, _ = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt, risk=risk,
+    loss, _ = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt, risk=risk,
                            cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
     grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
     value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z)))
@@ -156,14 +160,14 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         update = jax.jit(lambda g, state, z, val: opt.update(g, state, z, value=val, grad=g, value_fn=loss))
     else:
         update = jax.jit(lambda g, state, z, val: opt.update(g, state, z))
-    z = gainparams.from_gains(init, names, bounds)
+    z = gainparams.from_gains(init, names, bounds, move_time)
     state = opt.init(z)
     config = {"mechanism": mech.name, "params": {k: float(v) for k, v in mech.params.items()},
               "objective": {"weights": objective.weights, "band": objective.band, "smooth": objective.smooth,
                             "torque_limit": objective.torque_limit},
               "names": list(names), "bounds": bounds, "init": {k: float(np.asarray(v)) for k, v in asdict(init).items()},
               "spread": asdict(spread) if spread is not None else None, "batch": batch, "seed": seed, "risk": risk,
-              "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt}
+              "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt, "move_time": move_time}
     config = json.loads(json.dumps(config, default=str))
     history, start = [], 0
     best = (math.inf, z)
@@ -186,7 +190,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                 cause = "loss" if not math.isfinite(val) else "gradient"
                 raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
-            gains = gainparams.to_gains(z, names, bounds, init)
+            tuned = gainparams.values(z, names, bounds)
             if val < best[0]:
                 best = (val, z)
             updates, new_state = update(g, state, z, val)
@@ -194,7 +198,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step \
                 + batch_size * _line_search_evaluations(new_state)
             history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
-                            "gains": {n: float(getattr(gains, n)) for n in names}})
+                            "gains": {n: float(v) for n, v in tuned.items()}})
             if not bool(jnp.all(jnp.isfinite(new_z))):
                 raise TuningError(f"non-finite gains after the update of step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
@@ -212,7 +216,9 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         raise
     best_z = best[1] if math.isfinite(best[0]) else z
     best_step = next((h["step"] for h in history if h["loss"] == best[0]), None)
-    return TuneResult(gainparams.to_gains(best_z, names, bounds, init), init, history, np.asarray(best_z), best_step, mode)
+    q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
+    return TuneResult(gainparams.to_gains(best_z, names, bounds, init), init, history, np.asarray(best_z), best_step, mode,
+                      gainparams.to_reference(best_z, names, bounds, reference, q0))
 
 
 def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.GradientTransformation:

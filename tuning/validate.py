@@ -20,9 +20,16 @@ KEYS = {"settling_time_2pct": "settling 2 % of θ_d [s]", "settling_time_2pct_fi
 
 
 def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0, dt=1e-3, progress=False) -> dict:
-    """``{label: MonteCarloResult}`` of each set of ``gains`` on the same ``n`` validation plants."""
-    return {label: jm.monte_carlo(mech, g, reference, spread, n, seed=seed, t_final=t_final, dt=dt, progress=progress)
-            for label, g in gains.items()}
+    """``{label: MonteCarloResult}`` of each set of ``gains`` on the same ``n`` validation plants.
+
+    A value of ``gains`` is a :class:`jaxmech.Gains` (run with ``reference``) or a pair
+    ``(gains, its own reference)`` (as ``TuneResult.reference`` after tuning ``move_time``).
+    """
+    runs = {}
+    for label, g in gains.items():
+        g, ref = g if isinstance(g, tuple) else (g, reference)
+        runs[label] = jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=dt, progress=progress)
+    return runs
 
 
 def _p95(values, ok):
