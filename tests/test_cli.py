@@ -107,14 +107,17 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
 
 def test_tune_writes_gains_and_resumes(tmp_path):
     out = tmp_path / "tune"
-    assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--compare", "--out", str(out)]) == 0
+    tuned = ["--tune", "Lambda,K,eps,move_time"]
+    assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--compare", *tuned, "--out", str(out)]) == 0
     assert (out / "loss_vs_rollouts.png").exists()
+    reference = json.loads((out / "reference.json").read_text())
+    assert reference["kind"] == "quintic" and 0.05 <= reference["duration"] <= 2.0
     comparison = json.loads((out / "history.json").read_text())["comparison"]
     assert set(comparison["best"]) == {"gradient (Adam, forward mode)", "random search", "Nelder-Mead"}
     gains = json.loads((out / "gains.json").read_text())
     assert set(gains) == {"Lambda", "K", "eps", "alpha_bar", "alpha"}
     assert len(json.loads((out / "history.json").read_text())["history"]) == 3
-    assert main(["tune", "slider_crank", "--steps", "4", "--t-final", "0.5", "--resume", "--out", str(out)]) == 0
+    assert main(["tune", "slider_crank", "--steps", "4", "--t-final", "0.5", "--resume", *tuned, "--out", str(out)]) == 0
     assert len(json.loads((out / "history.json").read_text())["history"]) == 4
     assert main(["tune", "slider_crank", "--tune", "Lambda,mass", "--out", str(tmp_path / "x")]) == 2
     assert (out / "loss.png").exists() and comparison["target"] == min(comparison["best"]["random search"],

@@ -36,6 +36,43 @@ def test_gradients_match_central_differences():
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-10, atol=1e-12)
 
 
+def test_move_time_shapes_the_reference_and_its_gradient_is_exact():
+    names = ("Lambda", "move_time")
+    bounds = gp.check(names, None)
+    # off the 1 ms grid: at T = 0.3 s the jerk's jump at t = T falls on a step boundary, a kink in T
+    z0 = gp.from_gains(jm.Gains(), names, bounds, move_time=0.3137)
+    ref = gp.to_reference(z0, names, bounds, REF, jnp.array([4.712]))
+    assert ref.kind == "quintic" and float(ref.duration) == pytest.approx(0.3137, rel=1e-12)
+    np.testing.assert_allclose(ref.q_start, [4.712])
+    np.testing.assert_allclose(ref.q_end, REF.q_end)
+    assert gp.to_reference(z0, ("Lambda",), bounds, REF, jnp.array([4.712])) is REF
+    with pytest.raises(ValueError, match="move_time shapes a set-point reference"):
+        gp.to_reference(z0, names, bounds, jm.reference.quintic(4.712, 5.76, 1.0), jnp.array([4.712]))
+    obj = Objective(weights={"settling": 1.0, "itse": 1.0, "effort": 1e-2})
+    loss, _ = make_loss(MECH, obj, REF, names, bounds, jm.Gains(eps=0.5), {"params": {}, "mu": jnp.zeros(1)}, **KW)
+    g = jax.jit(jax.jacfwd(loss))(z0)
+    f = jax.jit(loss)
+    h = 1e-5
+    fd = np.array([(f(z0 + h * e) - f(z0 - h * e)) / (2 * h) for e in np.eye(2)])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)
+    assert abs(g[1]) > 1e-3  # the move time does steer this loss
+
+
+def test_settling_terms_on_a_first_order_response_with_an_offset():
+    from types import SimpleNamespace
+
+    t = jnp.linspace(0.0, 2.0, 4001)
+    step, tc, offset, band = 1.0, 0.1, 0.1, 0.02  # stops 10 % short of q_d, time constant 0.1 s
+    q = (1.0 - offset) * step * (1.0 - jnp.exp(-t / tc))
+    traj = SimpleNamespace(t=t, q=q[:, None], q_d=jnp.full((t.size, 1), step), tau=jnp.zeros((t.size, 1)),
+                           lam=jnp.zeros((t.size, 1)), lam_d=jnp.zeros((t.size, 1)))
+    terms = Objective(weights={"settling": 1.0}, band=band, smooth=1e-5).terms(traj)  # a sharp logistic
+    assert float(terms["settling"]) == pytest.approx(2.0, abs=1e-3)  # never inside the band around q_d
+    # inside the band around its own final value once (1 − offset) e^(−t/tc) < band
+    assert float(terms["settling_final"]) == pytest.approx(tc * np.log((1.0 - offset) / band), abs=1e-3)
+    assert float(terms["steady_state"]) == pytest.approx(offset**2, rel=1e-6)
+
+
 def test_bounded_parametrisation_round_trips_and_stays_inside():
     g = jm.Gains(Lambda=7.0, K=33.0, eps=0.02, alpha_bar=1.5)
     names = ("Lambda", "K", "eps", "alpha_bar")

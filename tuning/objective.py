@@ -4,7 +4,8 @@ With ``e(t) = q(t) − q_d(t_end)``, the step ``Δ = q_d(t_end) − q(0)``, samp
 ``h`` apart, and ``σ`` the logistic function:
 
 * ``settling``  soft time outside the ±band·|Δ| band: ``Σ_k h σ((|e_k| − b|Δ|)/(w|Δ|))`` [s]
-  (equals the settling time for a response that leaves the band once; ``w`` = ``smooth``)
+  (``w`` = ``smooth``; for a response that leaves the band once it tends to the settling time as
+  ``w → 0``, and at ``w > 0`` also counts ``σ(−b/w)`` of the time after it: 1.8 % at the defaults)
 * ``settling_final`` the same around the run's own final value ``q(t_end)`` instead of
   ``q_d`` [s]: the time still moving, which keeps a signal when friction leaves an offset
   outside the set-point band (pair it with ``steady_state`` so that stopping early does not pay)
