@@ -192,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "search on the loss (its trials count as rollouts; ignores --lr and --clip) (default adam)")
     tu.add_argument("--lr", type=float, default=0.05, help="Adam learning rate in the unconstrained space (default 0.05)")
     tu.add_argument("--clip", type=float, default=1.0, help="clip the gradient to this global norm before Adam (default 1)")
+    tu.add_argument("--sample-clip", type=float, default=None, metavar="NORM",
+                    help="clip each training plant's gradient to this norm before averaging, and drop plants whose "
+                         "gradient is non-finite (for friction batches with stick-slip; forward mode) (default off)")
     tu.add_argument("--torque-limit", type=float, default=None,
                     help="peak |τ| limit [N·m] (default: the peak with the paper's gains on the nominal plant)")
     tu.add_argument("--robust", action="store_true", help="tune over a batch of plants: masses ±20 %%, friction μ ∈ [0, 0.5]")
@@ -445,7 +448,7 @@ def _cmd_tune(args) -> int:
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
     result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optimizer, spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
-                  dt=dt, out_dir=out, resume=args.resume)
+                  dt=dt, out_dir=out, resume=args.resume, sample_clip=args.sample_clip)
     g = result.gains
     gains = {k: float(getattr(g, k)) for k in ("Lambda", "K", "eps", "alpha_bar", "alpha")}
     after = simulate(mech, g, result.reference, geo.q0, [0.0], args.t_final, dt, save_every=save_every)

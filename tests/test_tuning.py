@@ -73,6 +73,21 @@ def test_settling_terms_on_a_first_order_response_with_an_offset():
     assert float(terms["steady_state"]) == pytest.approx(offset**2, rel=1e-6)
 
 
+def test_sample_clip_clips_each_plant_and_drops_non_finite_ones():
+    from tuning.optimize import _clipped_value_and_grad
+
+    def per_sample(z):  # three "plants": gradients -2, 200 and +inf at z = 0
+        return jnp.stack([(z[0] - 1.0) ** 2, 100.0 * (z[0] + 1.0) ** 2, jnp.sqrt(jnp.abs(z[0]))])
+
+    val, g, dropped = _clipped_value_and_grad(per_sample, "mean", 0.2, 50.0)(jnp.zeros(1))
+    assert float(val) == pytest.approx(101.0 / 3.0) and int(dropped) == 1
+    np.testing.assert_allclose(g, [(-2.0 + 50.0) / 3.0])  # 200 clipped to 50, the infinite one left out
+    val, g, _ = _clipped_value_and_grad(per_sample, "cvar", 1 / 3, 50.0)(jnp.zeros(1))  # the worst plant alone
+    assert float(val) == pytest.approx(100.0) and float(g[0]) == pytest.approx(50.0)
+    with pytest.raises(ValueError, match="sample_clip=0.0 must be > 0"):
+        tune(MECH, Objective.preset("paper", torque_limit=5.3), REF, steps=1, sample_clip=0.0, progress=False, **KW)
+
+
 def test_bounded_parametrisation_round_trips_and_stays_inside():
     g = jm.Gains(Lambda=7.0, K=33.0, eps=0.02, alpha_bar=1.5)
     names = ("Lambda", "K", "eps", "alpha_bar")

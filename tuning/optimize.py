@@ -85,12 +85,38 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
 
     def loss(z):
         v = per_sample(z)
-        if risk == "mean":
-            return jnp.mean(v)
-        k = max(1, math.ceil(cvar_alpha * v.shape[0]))
-        return jnp.mean(jnp.sort(v)[-k:])
+        return jnp.sum(risk_weights(v, risk, cvar_alpha) * v)
 
     return loss, per_sample
+
+
+def risk_weights(values, risk="mean", cvar_alpha=0.2):
+    """``∂ loss / ∂ values``: ``1/B`` each for the mean; ``1/k`` on the worst ``k = ⌈αB⌉`` for the CVaR."""
+    if risk == "mean":
+        return jnp.full_like(values, 1.0 / values.shape[0])
+    k = max(1, math.ceil(cvar_alpha * values.shape[0]))
+    worst = jnp.argsort(values)[-k:]
+    return jnp.zeros_like(values).at[worst].set(1.0 / k)
+
+
+def _clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip):
+    """Loss and a gradient in which each plant's gradient is clipped to norm ``sample_clip``.
+
+    Forward mode gives every plant's gradient at no extra cost (``jacfwd`` of the per-plant
+    losses).  A plant whose gradient is non-finite (its sensitivities overflowed, as through
+    stick–slip under the switching term) contributes none and is counted in ``dropped``.
+    """
+
+    def value_and_grad(z):
+        jac, v = jax.jacfwd(lambda z: (per_sample(z), per_sample(z)), has_aux=True)(z)
+        norms = jnp.linalg.norm(jac, axis=-1)
+        finite = jnp.isfinite(norms)
+        scale = jnp.where(finite, jnp.minimum(1.0, sample_clip / jnp.where(finite & (norms > 0), norms, 1.0)), 0.0)
+        w = risk_weights(v, risk, cvar_alpha)
+        g = jnp.sum((w * scale)[:, None] * jnp.where(finite[:, None], jac, 0.0), axis=0)
+        return jnp.sum(w * v), g, jnp.sum(~finite)
+
+    return value_and_grad
 
 
 def _config_hash(config):
@@ -123,12 +149,16 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
          steps: int = 60, optimizer: optax.GradientTransformation | None = None, spread: jm.Spread | None = None,
          batch: int = 16, seed: int = 0, risk: str = "mean", cvar_alpha: float = 0.2, mode: str = "auto",
          t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
-         progress: bool = True, move_time: float | None = None) -> TuneResult:
+         progress: bool = True, move_time: float | None = None, sample_clip: float | None = None) -> TuneResult:
     """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax.
 
     ``names`` are gains of :class:`jaxmech.Gains` and optionally ``move_time`` (start value
     ``move_time``, default :data:`tuning.params.MOVE_TIME_INIT`), which turns the set-point
     ``reference`` into a minimum-jerk move of that duration (``TuneResult.reference``).
+
+    ``sample_clip`` clips each training plant's gradient to that norm before the batch average
+    and drops plants whose gradient is non-finite (counted in ``history[i]["dropped"]``): for
+    batches in which a few plants' sensitivities blow up (stick–slip under friction).
 
     The default optimiser is Adam (learning rate 0.1) after clipping the gradient to norm 1:
     through a thin boundary layer the exact gradient of a switching law can spike by many orders
@@ -149,12 +179,17 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         jm.montecarlo.validate_spread(spread, mech)
     init = init or jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
     mode = ("forward" if len(names) <= 8 else "reverse") if mode == "auto" else mode
+    if sample_clip is not None and not (sample_clip > 0 and mode == "forward"):
+        raise ValueError(f"sample_clip={sample_clip} must be > 0, with forward-mode gradients (mode={mode!r})")
     draws = _draws(mech, spread, batch if spread is not None else 1, seed)
     friction = spread is not None and spread.friction is not None
-    loss, _ = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt, risk=risk,
+    loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt, risk=risk,
                            cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
     grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
-    value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z)))
+    if sample_clip is None:
+        value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z), 0))
+    else:
+        value_and_grad = jax.jit(_clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip))
     opt = optimizer or default_optimizer()
     if isinstance(opt, optax.GradientTransformationExtraArgs):  # line searches (optax.lbfgs) call the loss themselves
         update = jax.jit(lambda g, state, z, val: opt.update(g, state, z, value=val, grad=g, value_fn=loss))
@@ -167,7 +202,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                             "torque_limit": objective.torque_limit},
               "names": list(names), "bounds": bounds, "init": {k: float(np.asarray(v)) for k, v in asdict(init).items()},
               "spread": asdict(spread) if spread is not None else None, "batch": batch, "seed": seed, "risk": risk,
-              "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt, "move_time": move_time}
+              "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt, "move_time": move_time,
+              "sample_clip": sample_clip}
     config = json.loads(json.dumps(config, default=str))
     history, start = [], 0
     best = (math.inf, z)
@@ -184,8 +220,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     step = start
     try:
         while step < steps:
-            val, g = value_and_grad(z)
-            val, gnorm = float(val), float(jnp.linalg.norm(g))
+            val, g, dropped = value_and_grad(z)
+            val, gnorm, dropped = float(val), float(jnp.linalg.norm(g)), int(dropped)
             if not (math.isfinite(val) and math.isfinite(gnorm)):
                 cause = "loss" if not math.isfinite(val) else "gradient"
                 raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
@@ -198,7 +234,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step \
                 + batch_size * _line_search_evaluations(new_state)
             history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
-                            "gains": {n: float(v) for n, v in tuned.items()}})
+                            "gains": {n: float(v) for n, v in tuned.items()}, **({"dropped": dropped} if dropped else {})})
             if not bool(jnp.all(jnp.isfinite(new_z))):
                 raise TuningError(f"non-finite gains after the update of step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
