@@ -173,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tu = sub.add_parser("tune", help="tune Λ, K, ε (and ᾱ) by gradient descent through the simulation (optax)",
                         description="Tune the SMC gains against a differentiable objective (tuning.Objective) by optax "
-                                    "(Adam), with exact gradients through the integrator. --robust tunes over a fixed "
+                                    "(Adam, or L-BFGS with --optimizer lbfgs), with exact gradients through the integrator. --robust tunes over a fixed "
                                     "batch of plants (masses ±20 %%, friction 0-0.5) and reports a held-out batch. "
                                     "Writes gains.json, history.json, tuned.png and checkpoint.json (every few steps and "
                                     "on Ctrl-C; --resume continues bit-for-bit).", epilog=EPILOG_UNITS)

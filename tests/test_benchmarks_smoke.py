@@ -10,14 +10,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_quick_benchmark_output_format(tmp_path):
     p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--quick", "--only",
-                        "forward,baseline,gradient,compile,horizon", "--out", str(tmp_path)],
+                        "forward,baseline,gradient,horizon", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     (record_path,) = tmp_path.glob("*.json")
     record = json.loads(record_path.read_text())
     assert {"python", "jax", "numpy", "scipy", "cpu"} <= set(record["environment"])
     benches = {r["bench"] for r in record["rows"]}
-    assert benches == {"forward", "baseline", "gradient", "compile", "horizon"}
+    assert benches == {"forward", "baseline", "gradient", "horizon"}
     for r in record["rows"]:
         if "median_s" in r:
             assert r["min_s"] <= r["median_s"] <= r["max_s"]

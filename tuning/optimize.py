@@ -183,8 +183,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         raise ValueError(f"sample_clip={sample_clip} must be > 0, with forward-mode gradients (mode={mode!r})")
     draws = _draws(mech, spread, batch if spread is not None else 1, seed)
     friction = spread is not None and spread.friction is not None
-    loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt, risk=risk,
-                           cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
+    loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt,
+                                 risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
     grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
     if sample_clip is None:
         value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z), 0))
@@ -243,6 +243,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             if progress:
                 rate = (history[-1]["rollouts"] - rollouts0) / (time.perf_counter() - t0)
                 print(f"step {step:4d}/{steps}  loss {val:.6g}  |grad| {gnorm:.3g}  {rate:.0f} rollouts/s  "
+                      + (f"({dropped} plants' gradients non-finite, dropped)  " if dropped else "")
                       + " ".join(f"{n}={v:.4g}" for n, v in history[-1]["gains"].items()), file=sys.stderr, flush=True)
             if ck_path is not None and (step % checkpoint_every == 0 or step == steps):
                 _save(ck_path, z, state, step, history, config, best)
