@@ -179,9 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "on Ctrl-C; --resume continues bit-for-bit).", epilog=EPILOG_UNITS)
     tu.add_argument("mechanism", choices=names, metavar="MECH", help=f"one of: {', '.join(names)}")
     tu.add_argument("--objective", default="paper", help="preset: paper (settle fast, no overshoot, small force error, "
-                                                           "torque ≤ the paper gains' peak), robust (settle fast to wherever "
-                                                           "friction stops it, end near θ_d; for --robust with friction), "
-                                                           "fast, gentle (default paper)")
+                                                           "torque ≤ the paper gains' peak), fast, gentle (default paper)")
     tu.add_argument("--tune", default=None,
                     help="values to tune, from Lambda,K,eps,alpha_bar,move_time (default Lambda,K,eps; with --robust also "
                          "alpha_bar, the switching amplitude that fights friction). move_time [s] turns the step to θ_d "

@@ -31,8 +31,6 @@ TERMS = ("settling", "settling_final", "itse", "overshoot", "steady_state", "for
 PRESETS = {
     # the paper's objective: settle fast, no overshoot, small force error, bounded torque
     "paper": {"settling": 1.0, "overshoot": 50.0, "force_error": 0.1, "torque_limit": 1.0},
-    # for plant batches with friction: settle (to wherever friction lets it stop) fast, end near q_d
-    "robust": {"settling_final": 1.0, "steady_state": 100.0, "overshoot": 50.0, "force_error": 0.1, "torque_limit": 1.0},
     "fast": {"settling": 1.0, "itse": 1.0},
     "gentle": {"settling": 1.0, "effort": 0.01, "chattering": 0.01},
 }
