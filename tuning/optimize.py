@@ -99,6 +99,16 @@ def risk_weights(values, risk="mean", cvar_alpha=0.2):
     return jnp.zeros_like(values).at[worst].set(1.0 / k)
 
 
+def _and_value(f):
+    """``z -> (f(z), f(z))`` from one evaluation: with ``has_aux``, jacfwd returns the primal it computed anyway."""
+
+    def both(z):
+        v = f(z)
+        return v, v
+
+    return both
+
+
 def _clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip):
     """Loss and a gradient in which each plant's gradient is clipped to norm ``sample_clip``.
 
@@ -108,7 +118,7 @@ def _clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip):
     """
 
     def value_and_grad(z):
-        jac, v = jax.jacfwd(lambda z: (per_sample(z), per_sample(z)), has_aux=True)(z)
+        jac, v = jax.jacfwd(_and_value(per_sample), has_aux=True)(z)
         norms = jnp.linalg.norm(jac, axis=-1)
         finite = jnp.isfinite(norms)
         scale = jnp.where(finite, jnp.minimum(1.0, sample_clip / jnp.where(finite & (norms > 0), norms, 1.0)), 0.0)
@@ -185,9 +195,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     friction = spread is not None and spread.friction is not None
     loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt,
                                  risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
-    grad_fn = jax.jacfwd(loss) if mode == "forward" else jax.grad(loss)
-    if sample_clip is None:
-        value_and_grad = jax.jit(lambda z: (loss(z), grad_fn(z), 0))
+    if sample_clip is None and mode == "forward":
+        value_and_grad = jax.jit(lambda z: (lambda g, v: (v, g, 0))(*jax.jacfwd(_and_value(loss), has_aux=True)(z)))
+    elif sample_clip is None:
+        value_and_grad = jax.jit(lambda z: (*jax.value_and_grad(loss)(z), 0))
     else:
         value_and_grad = jax.jit(_clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip))
     opt = optimizer or default_optimizer()
