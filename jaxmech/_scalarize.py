@@ -314,7 +314,10 @@ def _call(key):
 def _scan(eqn, *ins):
     p = eqn.params
     body, length = p["jaxpr"], p["length"]
-    nc, ncarry = p["num_consts"], p["num_carry"]
+    if "num_consts" in p:
+        nc, ncarry = p["num_consts"], p["num_carry"]
+    else:  # jax >= 0.11: the operands are grouped by a flat tree (consts, carry, xs) instead of two counts
+        nc, ncarry = (len(group) for group in p["ft_in"].unpack()[:2])
     consts, carry, xs = list(ins[:nc]), list(ins[nc:nc + ncarry]), list(ins[nc + ncarry:])
     ys = []
     order = range(length - 1, -1, -1) if p["reverse"] else range(length)

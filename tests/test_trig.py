@@ -9,8 +9,19 @@ from jaxmech import trig
 
 
 def ulps(got, want):
+    """Largest error of ``got`` in units of the float64 spacing at ``want`` (``want`` may be a long double)."""
     got, want = np.asarray(got), np.asarray(want)
-    return np.max(np.abs(got - want) / np.spacing(np.abs(want)))
+    return np.max(np.abs(got.astype(want.dtype) - want) / np.spacing(np.abs(want).astype(np.float64)))
+
+
+def exact(f, *args):
+    """``f`` in long double where it has more bits than float64 (x86: 64), else in float64.
+
+    numpy's float64 ``arcsin`` is itself up to ~2.4 ulp off in numpy 1.26 (0.8 ulp in 2.x),
+    so the inverse functions are measured against the long-double libm instead.
+    """
+    dtype = np.longdouble if np.finfo(np.longdouble).nmant > np.finfo(np.float64).nmant else np.float64
+    return f(*(np.asarray(a, dtype) for a in args))
 
 
 @pytest.mark.parametrize("scale", [1.0, 10.0, 1e3, 1e5, 1.6e6])
@@ -43,10 +54,10 @@ def test_float32(rng):
 def test_inverse_functions_within_two_ulp(rng):
     y = rng.standard_normal(100_000) * 10.0 ** rng.uniform(-5, 5, 100_000)
     x = rng.standard_normal(100_000) * 10.0 ** rng.uniform(-5, 5, 100_000)
-    assert ulps(jax.jit(trig.arctan2)(y, x), np.arctan2(y, x)) <= 2
+    assert ulps(jax.jit(trig.arctan2)(y, x), exact(np.arctan2, y, x)) <= 2
     u = rng.uniform(-1, 1, 100_000)
-    assert ulps(jax.jit(trig.arcsin)(u), np.arcsin(u)) <= 2
-    assert ulps(jax.jit(trig.arccos)(u), np.arccos(u)) <= 2
+    assert ulps(jax.jit(trig.arcsin)(u), exact(np.arcsin, u)) <= 2
+    assert ulps(jax.jit(trig.arccos)(u), exact(np.arccos, u)) <= 2
 
 
 def test_special_values_match_numpy():
