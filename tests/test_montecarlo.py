@@ -3,9 +3,11 @@
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -188,18 +190,74 @@ def test_bad_spreads(spread, n, match):
         jm.monte_carlo(MECH, GAINS, REF, spread, n, **KW)
 
 
+def _cli_study(out, n):
+    return [sys.executable, "-m", "jaxmech", "montecarlo", "slider_crank", "--n", str(n), "--spread", "m2=0.2,mB=0.2",
+            "--friction", "0:0.5", "--t-final", "0.5", "--chunk", "2", "--out", str(out)]
+
+
+def _run_and_kill_after_a_chunk(args, out, env, log):
+    """Start the CLI and SIGKILL it as soon as one finished chunk file is there; its exit status."""
+    with open(log, "w") as err:
+        p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err, env=env)
+        try:
+            deadline = time.monotonic() + 600
+            while p.poll() is None and time.monotonic() < deadline:
+                if any((out / "chunks").glob("chunk_*.npz")):
+                    p.kill()  # SIGKILL: no handler runs, nothing is tidied up
+                    break
+                time.sleep(0.005)
+        finally:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+    return p.returncode
+
+
 def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path):
-    out = tmp_path / "mc"
-    args = [sys.executable, "-m", "jaxmech", "montecarlo", "slider_crank", "--n", "40", "--spread", "m2=0.2,mB=0.2",
-            "--friction", "0:0.5", "--t-final", "0.5", "--chunk", "16", "--out", str(out)]
+    """Killed (SIGKILL) after a few chunks, the same command resumes: finished chunks are reused, not rewritten,
+    and the result is that of an uninterrupted in-process study."""
     env = {**os.environ, "JAXMECH_CACHE_DIR": str(tmp_path / "cache")}
+    for attempt, n in enumerate((24, 96, 384)):  # 12, 48, 192 chunks of 2: more if a run ends before the kill lands
+        out = tmp_path / f"mc{attempt}"
+        args = _cli_study(out, n)
+        rc = _run_and_kill_after_a_chunk(args, out, env, tmp_path / f"killed{attempt}.log")
+        kept = sorted((out / "chunks").glob("chunk_*.npz"))
+        assert rc in (0, -signal.SIGKILL), (tmp_path / f"killed{attempt}.log").read_text()
+        if rc == -signal.SIGKILL and 0 < len(kept) < n // 2:
+            break
+    else:
+        pytest.fail("three runs of the CLI finished every chunk before they could be killed")
+    assert not (out / "samples.npz").exists()
+    before = {f.name: (f.stat().st_ino, f.stat().st_mtime_ns) for f in kept}
+
     p = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
     assert p.returncode == 0, p.stderr
     assert "samples/s" in p.stderr and "ETA" in p.stderr
+    chunks = sorted((out / "chunks").glob("chunk_*.npz"))
+    assert len(chunks) == n // 2
+    assert {f.name: (f.stat().st_ino, f.stat().st_mtime_ns) for f in kept} == before  # read back, not recomputed
     for name in ("samples.npz", "summary.json", "envelope_theta.png", "histograms.png", "scatter_settling.png"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["samples"] == 40 and summary["devices"] >= 1
+    assert summary["samples"] == n and summary["devices"] >= 1
+
+    # the same study in-process, uninterrupted (one chunk, one device; the defaults the CLI documents)
+    whole = jm.monte_carlo(MECH, jm.Gains(), jm.setpoint(MECH.geometry.q_target, 15.0),
+                           jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5)), n, seed=0, t_final=0.5)
+    with np.load(out / "samples.npz") as got:
+        np.testing.assert_array_equal(got["index"], np.arange(n))
+        np.testing.assert_array_equal(got["status"], whole.status)
+        for k in ("mu", "q0", "slider_force"):
+            np.testing.assert_array_equal(got[k], getattr(whole, k))
+        for k, v in whole.params.items():
+            np.testing.assert_array_equal(got["param_" + k], v)
+        for k in ("theta", "tau", "lam", "t_envelope", "t_status"):
+            np.testing.assert_allclose(got[k], getattr(whole, k), rtol=0, atol=1e-12)
+        assert {k[7:] for k in got.files if k.startswith("metric_")} == set(whole.metrics)
+        for k, v in whole.metrics.items():
+            np.testing.assert_allclose(got["metric_" + k], v, rtol=0, atol=1e-12, equal_nan=True)
+    assert summary["ok"] == whole.summary["ok"] == n
+
     bad = subprocess.run(args[:-4] + ["--spread", "m2=-1", "--out", str(tmp_path / "x")], capture_output=True,
                          text=True, timeout=600, env=env)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "jaxmech: error:" in bad.stderr
