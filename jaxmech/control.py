@@ -66,12 +66,29 @@ def as_matrix(x, k: int, dtype) -> jax.Array:
     return x * jnp.eye(k, dtype=dtype) if x.ndim == 0 else x.reshape(k, k)
 
 
+@jax.custom_jvp
+def _layer_slope(value, x):
+    """``value`` with the derivative of ``x`` (slope 1): the switching function linearised as inside its layer."""
+    return value
+
+
+@_layer_slope.defjvp
+def _layer_slope_jvp(primals, tangents):
+    return _layer_slope(*primals), tangents[1]
+
+
+LAYER_SWITCHING = {"sat": "sat_layer", "tanh": "tanh_layer"}
+"""Internal variants for :func:`jaxmech.stability.layer_linearization`: same values, slope 1 everywhere."""
+
+
 def switch(name: str, x):
     """``sgn``, ``sat`` (clip to [−1, 1]) or ``tanh`` of ``x`` (already divided by ε)."""
     if name == "sat":
         return jnp.clip(x, -1.0, 1.0)
     if name == "tanh":
         return jnp.tanh(x)
+    if name in ("sat_layer", "tanh_layer"):
+        return _layer_slope(switch(name[:-6], x), x)
     if name == "sign":
         return jnp.sign(x)
     raise ValueError(unknown_name("switching", name, SWITCHING))

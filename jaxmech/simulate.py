@@ -11,7 +11,6 @@ is traced, so new values do not retrace, and the whole call composes with ``vmap
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 from functools import partial
 
@@ -19,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _precision
+from . import _linalg, _precision, integrators, stability
 from ._scalarize import scalarize
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
@@ -27,7 +26,7 @@ from .integrators import INTEGRATORS
 from .kinematics import check_assembly, placement, velocity_map
 from .loads import Loads
 from .model import Mechanism, all_concrete, unknown_name
-from .reference import KINDS, Reference
+from .reference import KINDS, Reference, setpoint
 from .status import Status
 from .terms import reduced_inertia
 
@@ -38,8 +37,8 @@ MAX_STEPS = 10_000_000
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["t", "q", "qd", "Q", "q_d", "lam", "lam_d", "lam_c", "U", "tau", "s1", "f", "x",
-                 "friction", "normal", "status", "t_status"],
-    meta_fields=["sliders"],
+                 "friction", "normal", "status", "t_status", "status_rate", "safe_dt"],
+    meta_fields=["sliders", "integrator"],
 )
 @dataclass(frozen=True)
 class Trajectory:
@@ -58,8 +57,13 @@ class Trajectory:
             normal reaction on each slider [N].
         status: a :class:`~jaxmech.status.Status` code; the run stops integrating at the first
             failure and holds its last good state.
-        t_status: time of the failure [s] (``inf`` when ok).
-        sliders: slider names (static).
+        t_status: time of the failure [s] (``inf`` when ok); for an unstable step, the time of the
+            state whose linearisation failed the check (the step from it was not taken).
+        status_rate: for an unstable step, the fastest decaying closed-loop mode there [1/s]
+            (:func:`jaxmech.stability.fast_rate`); 0 otherwise.
+        safe_dt: for an unstable step, the largest step the integrator is stable with there [s]
+            (:func:`jaxmech.stability.safe_dt`); ``inf`` otherwise.
+        sliders: slider names (static);  integrator: its name (static).
     """
 
     t: jax.Array
@@ -79,7 +83,10 @@ class Trajectory:
     normal: jax.Array
     status: jax.Array
     t_status: jax.Array
+    status_rate: jax.Array
+    safe_dt: jax.Array
     sliders: tuple = ()
+    integrator: str = ""
 
     @property
     def valid(self) -> jax.Array:
@@ -87,11 +94,16 @@ class Trajectory:
         return self.t <= jnp.expand_dims(self.t_status, -1)
 
     def status_message(self) -> str:
-        """``"ok"``, or what went wrong and when (for one trajectory)."""
+        """``"ok"``, or what went wrong and when (for one trajectory), e.g. ``"unstable step at t = 0.17 s:
+        rate 3.98e+03 1/s, safe dt <= 0.0007 s (rk4)"``."""
         code = Status(int(np.asarray(self.status)))
         if code == Status.OK:
             return "ok"
-        return f"{code.label} at t = {float(np.asarray(self.t_status)):.6g} s"
+        text = f"{code.label} at t = {float(np.asarray(self.t_status)):.6g} s"
+        if code == Status.UNSTABLE_STEP:
+            text += (f": rate {float(np.asarray(self.status_rate)):.3g} 1/s, safe dt <= "
+                     f"{float(np.asarray(self.safe_dt)):.3g} s" + (f" ({self.integrator})" if self.integrator else ""))
+        return text
 
 
 def save_stride(t_final: float, dt: float, save_dt: float) -> int:
@@ -103,8 +115,8 @@ def save_stride(t_final: float, dt: float, save_dt: float) -> int:
     return k
 
 
-@partial(jax.jit, static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse"))
-def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint, fuse):
+@partial(jax.jit, static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check"))
+def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint, fuse, step_check=True):
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
     maybe_fused = scalarize if fuse else (lambda fn: fn)
@@ -113,21 +125,38 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     # slower (the toggle at B = 1: 111 against 45 µs a step with save_every = 1), so it stays as written.
     rhs = maybe_fused(acceleration)
     placed = maybe_fused(placement)
+    linearized = maybe_fused(stability.linearization)  # the implicit steps and the step check
+    f = lambda t_, q_, qd_: rhs(system, t_, q_, qd_)  # noqa: E731
+    if integrator in integrators.IMPLICIT:  # they linearise f every step: from one fused program
+        f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_))
+    check_step = step_check and integrator not in integrators.IMPLICIT  # those are stable on every decaying mode
+    no_check = stability.no_check(q0)
+    layer = maybe_fused(stability.layer_linearization)
+
+    def check(t, q, qd):  # is the step stable for the closed loop's fastest mode here, the layer's included?
+        lin = jax.lax.stop_gradient(layer(system, t, q, qd))  # status only: no gradient
+        return stability.check(integrator, lin.Fq, lin.Fv, dt)
 
     def one_step(carry, _):
-        q, qd, k, status, t_status = carry
+        q, qd, k, status, t_status, failed = carry
         t = k * dt
-        q_new, qd_new = step(lambda t_, q_, qd_: rhs(system, t_, q_, qd_), t, (q, qd), dt)
+        if check_step:  # every CHECK_EVERY steps (k is not batched: a branch, also under vmap)
+            now = jax.lax.cond(k % stability.CHECK_EVERY == 0, check, lambda *_: no_check, t, q, qd)
+        else:
+            now = no_check
+        q_new, qd_new = step(f, t, (q, qd), dt)
         exists, regular = placed(system.plant, q_new)
         finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & exists
-        new_status = jnp.where(finite, jnp.where(regular, Status.OK, Status.SINGULAR), Status.NON_FINITE)
+        new_status = jnp.where(now.unstable, Status.UNSTABLE_STEP,
+                               jnp.where(finite, jnp.where(regular, Status.OK, Status.SINGULAR), Status.NON_FINITE))
         fail_now = (status == Status.OK) & (new_status != Status.OK)
         running = (status == Status.OK) & (new_status == Status.OK)
         q = jnp.where(running, q_new, q)
         qd = jnp.where(running, qd_new, qd)
-        t_status = jnp.where(fail_now, t + dt, t_status)
+        t_status = jnp.where(fail_now, jnp.where(now.unstable, t, t + dt), t_status)
+        failed = jax.tree_util.tree_map(lambda old, new: jnp.where(fail_now & now.unstable, new, old), failed, now)
         status = jnp.where(status == Status.OK, new_status, status)
-        return (q, qd, k + 1, status, t_status), None
+        return (q, qd, k + 1, status, t_status, failed), None
 
     step_fn = jax.checkpoint(one_step) if checkpoint else one_step
 
@@ -139,49 +168,46 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
         carry = jax.lax.cond(index < n_save - 1, advance, lambda c: c, carry)
         return carry, dict(t=t, q=q, qd=qd, **obs._asdict())
 
-    init = (q0, qd0, jnp.zeros((), dtype), jnp.asarray(Status.OK, jnp.int32), jnp.asarray(jnp.inf, dtype))
+    init = (q0, qd0, jnp.zeros((), dtype), jnp.asarray(Status.OK, jnp.int32), jnp.asarray(jnp.inf, dtype), no_check)
     final, out = jax.lax.scan(save_block, init, jnp.arange(n_save))
-    return out, final[3], final[4]
+    status, t_status, failed = final[3], final[4], final[5]
+    unstable = status == Status.UNSTABLE_STEP
+    rate = failed.rate
+    safe = stability.safe_dt(integrator, failed.Fq, failed.Fv, dt) if check_step else jnp.full((), jnp.inf, dtype)
+    return out, status, t_status, jnp.where(unstable, rate, 0.0), jnp.where(unstable, safe, jnp.inf)
 
 
-STABILITY_LIMIT = {"rk4": 2.78, "heun": 2.0, "euler": 2.0, "semi_implicit_euler": 2.0}
-"""``dt·rate`` beyond which each integrator is unstable on a decaying mode ``ẋ = −rate·x``."""
+STABILITY_LIMIT = stability.REAL_LIMIT
+"""``dt·rate`` beyond which each explicit integrator is unstable on a decaying mode ``ẋ = −rate·x``."""
 
 
 def sliding_rate(mech: Mechanism, q) -> jax.Array:
-    """``max eig(A⁻¹ LᵀL)`` [1/s]: how fast ``−L s1`` (Eq. 15) drives ``s1`` to zero, the stiffest closed-loop mode."""
+    """``max eig(A⁻¹ LᵀL)`` [1/s]: how fast ``−L s1`` (Eq. 15) alone drives ``s1`` to zero.
+
+    Inside the boundary layer the switching term adds a faster mode (:func:`jaxmech.stability.path_rate`).
+    """
     L = velocity_map(mech, q)
     return jnp.max(jnp.real(jnp.linalg.eigvals(_linalg.solve(reduced_inertia(mech, q), L.T @ L))))
 
 
-def suggested_dt(mech: Mechanism, q_start=None, q_end=None, integrator: str = "rk4") -> float:
-    """The largest of ``{1, 2, 5}·10^k`` s at most 1 ms that keeps ``dt·rate`` ≤ half the stability limit on the path.
+def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "rk4", *, gains: Gains | None = None,
+                 reference: Reference | None = None, controller: Mechanism | None = None, loads: Loads | None = None,
+                 regressor: str = "reference", switching: str = "sat", t_final: float = 2.0) -> float:
+    """A safe fixed step for the closed loop: the largest of ``{1, 2, 5}·10^k`` s at most 1 ms that keeps
+    ``dt·rate`` within half the integrator's stability limit, ``rate`` the fastest decaying closed-loop mode
+    on the sliding surface along the move (:func:`jaxmech.stability.path_rate`: the boundary layer's
+    ``ᾱ (LᵀY1)²/(α ε A)`` included).  1 ms for the implicit integrators.
 
-    ``q_start``, ``q_end`` default to the geometry's default move (``q0 → q_target``).
+    ``q_start``, ``q_end`` default to the geometry's default move (``q0 → q_target``), ``gains`` to the
+    paper's, ``reference`` to the set-point ``q_end``.  Needs concrete values.
     """
-    q_start = mech.geometry.q0 if q_start is None else q_start
-    q_end = mech.geometry.q_target if q_end is None else q_end
-    rate = _max_rate(mech, q_start, q_end)
-    if not math.isfinite(rate):
-        return 1e-3
-    limit = 0.5 * STABILITY_LIMIT[integrator] / rate
-    for k in range(3, 9):
-        for mant in (5, 2, 1):
-            dt = mant * 10.0 ** (-k)
-            if dt <= min(limit, 1e-3):
-                return dt
-    return 1e-9
-
-
-@jax.jit
-def _path_rate(mech, q_start, q_end):
-    qs = jnp.linspace(q_start, q_end, 17)
-    return jnp.nanmax(jax.vmap(lambda q: sliding_rate(mech, q))(qs))  # NaN where it cannot assemble
-
-
-def _max_rate(mech, q_start, q_end):
-    as_vec = lambda x: jnp.atleast_1d(jnp.asarray(x, float))  # noqa: E731
-    return float(_path_rate(mech, as_vec(q_start), as_vec(q_end)))
+    if integrator in integrators.IMPLICIT:
+        return stability.suggested_dt(math.inf, integrator)
+    q_start = plant.geometry.q0 if q_start is None else q_start
+    q_end = (plant.geometry.q_target if reference is None else reference.q_end) if q_end is None else q_end
+    reference = setpoint(q_end) if reference is None else reference
+    system = ClosedLoop(plant, controller, Gains() if gains is None else gains, reference, loads, regressor, switching)
+    return stability.suggested_dt(stability.path_rate(system, q_start, q_end, t_final), integrator)
 
 
 def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
@@ -239,6 +265,7 @@ def simulate(
     integrator: str = "rk4",
     checkpoint: bool = False,
     fuse: bool = True,
+    step_check: bool = True,
 ) -> Trajectory:
     """Simulate the closed loop ``plant + SMC`` from ``(q0, q̇0)`` for ``t_final`` seconds.
 
@@ -250,19 +277,25 @@ def simulate(
             geometry's ``q0`` at rest.
         t_final, dt: horizon and fixed step [s]; ``t_final/dt`` must be an integer multiple of
             ``save_every`` and at most :data:`MAX_STEPS`.  ``dt=None`` takes :func:`suggested_dt`
-            for the move (needs concrete plant parameters).
+            for the move, the boundary layer's rate included (needs concrete values).
         controller: the controller's model (``None``: it knows the plant exactly).  Robustness
             studies pass the nominal mechanism here and a drawn one as ``plant``.
         loads: known slider forces and friction on the plant (:class:`~jaxmech.loads.Loads`).
         save_every: keep every k-th step (decimation); :func:`save_stride` picks one.
         regressor: ``"reference"`` (Slotine–Li, default) or ``"desired"`` (Eq. 37).
         switching: ``"sat"`` (default), ``"tanh"`` or ``"sign"``.
-        integrator: ``"rk4"`` (default), ``"euler"``, ``"semi_implicit_euler"``, ``"heun"``.
+        integrator: a name in :data:`jaxmech.integrators.INTEGRATORS`: ``"rk4"`` (default), ``"euler"``,
+            ``"semi_implicit_euler"``, ``"heun"``, or a linearly implicit one for stiff loops (``"ros2"``,
+            ``"rodas3"``, ``"rodas4"``, ``"exprb22"``, ``"exprb32"``, ``"exprb43"``; ``docs/integrators.md``).
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
         fuse: evaluate the right-hand side unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`),
             which XLA fuses and vectorises over a batch; ``False`` runs the array code as written.
             Same values to round-off.
+        step_check: check the step's stability for the closed loop's fastest mode while the run goes
+            (every :data:`jaxmech.stability.CHECK_EVERY` steps, the boundary layer included); a step
+            beyond it stops the run with status ``UNSTABLE_STEP``, its time, the mode's rate
+            (``status_rate``) and the largest stable step there (``safe_dt``).  ``False`` skips it.
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -283,28 +316,21 @@ def simulate(
     if q0.shape != (plant.dof,) or qd0.shape != (plant.dof,):
         raise ValueError(f"q0 and qd0 must have length {plant.dof} for {plant.name}; got {q0.shape} and {qd0.shape}")
     concrete = all_concrete(q0, plant)
-    if dt is None:
-        if not (concrete and all_concrete(reference)):
-            raise ValueError("dt=None picks a safe step from the plant's concrete parameters; under jit or vmap pass dt")
-        dt = suggested_dt(plant, q0, reference.q_end, integrator)
-    n_steps = check_horizon(t_final, dt, save_every)
-    dt = float(dt)
     if all_concrete(gains):
         check_gains(gains, plant, switching)
     if concrete:
         check_assembly(plant, q0)
-        if all_concrete(reference):
-            rate = _max_rate(plant, q0, reference.q_end)
-            if rate * dt > STABILITY_LIMIT[integrator]:
-                warnings.warn(
-                    f"dt={dt} is beyond the {integrator} stability limit for {plant.name}: the sliding-surface mode "
-                    f"decays at {rate:.4g} 1/s (A/LᵀL = {1e3 / rate:.3g} ms), so dt·rate = {rate * dt:.3g} > "
-                    f"{STABILITY_LIMIT[integrator]}; use dt <= {suggested_dt(plant, q0, reference.q_end, integrator):g}",
-                    stacklevel=2,
-                )
+    if dt is None:
+        if not (concrete and all_concrete(reference, gains, controller, loads)):
+            raise ValueError("dt=None picks a safe step from the plant's concrete parameters; under jit or vmap pass dt")
+        dt = suggested_dt(plant, q0, reference.q_end, integrator, gains=gains, reference=reference, controller=controller,
+                          loads=loads, regressor=regressor, switching=switching, t_final=t_final)
+    n_steps = check_horizon(t_final, dt, save_every)
+    dt = float(dt)
     system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching)
-    out, status, t_status = _rollout(
+    out, status, t_status, status_rate, safe_dt = _rollout(
         system, q0, qd0, jnp.asarray(dt, dtype), integrator=integrator, n_save=n_steps // save_every + 1,
-        save_every=save_every, checkpoint=checkpoint, fuse=fuse,
+        save_every=save_every, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
     )
-    return Trajectory(**out, status=status, t_status=t_status, sliders=plant.geometry.sliders)
+    return Trajectory(**out, status=status, t_status=t_status, status_rate=status_rate, safe_dt=safe_dt,
+                      sliders=plant.geometry.sliders, integrator=integrator)
