@@ -55,8 +55,9 @@ class Trajectory:
         f: constraint forces ``F = −Φ_Qᵀλ`` (paper's f1…fn), ``(T, n)``.
         x: slider positions [m], ``(T, sliders)``; friction, normal: friction force and guide
             normal reaction on each slider [N].
-        status: a :class:`~jaxmech.status.Status` code; the run stops integrating at the first
-            failure and holds its last good state.
+        status: a :class:`~jaxmech.status.Status` code; the run stops integrating at a singular or
+            non-finite state and holds its last good state; after an unstable step it goes on (a later
+            singular or non-finite state replaces the status).
         t_status: time of the failure [s] (``inf`` when ok); for an unstable step, the time of the
             state whose linearisation failed the check (the step from it was not taken).
         status_rate: for an unstable step, the fastest decaying closed-loop mode there [1/s]
@@ -147,15 +148,18 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
         q_new, qd_new = step(f, t, (q, qd), dt)
         exists, regular = placed(system.plant, q_new)
         finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & exists
-        new_status = jnp.where(now.unstable, Status.UNSTABLE_STEP,
-                               jnp.where(finite, jnp.where(regular, Status.OK, Status.SINGULAR), Status.NON_FINITE))
-        fail_now = (status == Status.OK) & (new_status != Status.OK)
-        running = (status == Status.OK) & (new_status == Status.OK)
+        hard = jnp.where(finite, jnp.where(regular, Status.OK, Status.SINGULAR), Status.NON_FINITE)
+        # a singular or non-finite state stops the run; an unstable step is recorded and the run goes on
+        # (its later samples are not to be trusted: Trajectory.valid), so a singularity after it still shows
+        alive = (status == Status.OK) | (status == Status.UNSTABLE_STEP)
+        stop_now = alive & (hard != Status.OK)
+        running = alive & (hard == Status.OK)
+        flag_now = (status == Status.OK) & now.unstable & (hard == Status.OK)
         q = jnp.where(running, q_new, q)
         qd = jnp.where(running, qd_new, qd)
-        t_status = jnp.where(fail_now, jnp.where(now.unstable, t, t + dt), t_status)
-        failed = jax.tree_util.tree_map(lambda old, new: jnp.where(fail_now & now.unstable, new, old), failed, now)
-        status = jnp.where(status == Status.OK, new_status, status)
+        t_status = jnp.where(stop_now, t + dt, jnp.where(flag_now, t, t_status))
+        failed = jax.tree_util.tree_map(lambda old, new: jnp.where(flag_now, new, old), failed, now)
+        status = jnp.where(stop_now, hard, jnp.where(flag_now, Status.UNSTABLE_STEP, status))
         return (q, qd, k + 1, status, t_status, failed), None
 
     step_fn = jax.checkpoint(one_step) if checkpoint else one_step

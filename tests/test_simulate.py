@@ -175,13 +175,23 @@ def test_eps_zero_is_fine_with_sign_switching():
     assert tr.status_message() == "ok"
 
 
-def test_stiff_step_warns_with_a_suggestion():
+def test_unstable_step_is_a_status_with_the_safe_step():
+    """Issue 15: RK4 at 1 ms is beyond the toggle's sliding-mode limit (rate ~2.9e3 1/s): the run says so, in-jit."""
     toggle = jm.mechanism("toggle")
-    with pytest.warns(UserWarning, match=r"use dt <= 0.0002"):
-        jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-3)
+    bad = jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-3)
+    assert int(bad.status) == jm.Status.UNSTABLE_STEP == 3
+    assert float(bad.t_status) == 0.0
+    assert 2.5e3 < float(bad.status_rate) < 4.5e3
+    # the safe step is the RK4 limit on that rate, and the run at it is stable
+    assert abs(float(bad.safe_dt) * float(bad.status_rate) - 2.785293563405282) < 1e-6
+    assert bad.status_message().startswith("unstable step at t = 0 s: rate ")
+    assert "safe dt <= 0.00095" in bad.status_message()
+    assert not np.asarray(bad.valid)[1:].any()  # every later sample is marked untrustworthy
+    good = jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-4)
+    assert good.status_message() == "ok" and float(good.safe_dt) == np.inf and float(good.status_rate) == 0.0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-4)
+        jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-3)  # a status, no warning
 
 
 def test_references_quintic_and_periodic():
