@@ -264,7 +264,8 @@ def monte_carlo(
     q0 = np.atleast_1d(np.asarray(mech.geometry.q0 if q0 is None else q0, float))
     qd0 = np.atleast_1d(np.asarray(np.zeros(mech.dof) if qd0 is None else qd0, float))
     if dt is None:
-        dt = suggested_dt(mech, q0, reference.q_end, integrator)
+        dt = suggested_dt(mech, q0, reference.q_end, integrator, gains=gains, reference=reference, switching=switching,
+                          regressor=regressor, t_final=t_final)
     if not (math.isfinite(save_dt) and save_dt > 0):
         raise ValueError(f"save_dt={save_dt} must be > 0")
     check_horizon(t_final, dt)

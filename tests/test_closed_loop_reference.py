@@ -56,10 +56,11 @@ CASES = {
 SAME_MAP_TOL = 1e-10  # engine against the reference's RK4 at the same dt (measured: 2e-13 at most)
 
 
-def run_engine(plant, controller, gains, reference, q0, qd0, t_final, dt, loads, save_every):
-    """The one call of ``jm.simulate`` in this file."""
+def run_engine(plant, controller, gains, reference, q0, qd0, t_final, dt, loads, save_every, step_check=False):
+    """The one call of ``jm.simulate`` in this file.  These tests compare discrete maps and their limit, so the
+    step check is off by default (the quick-return's dt = 2e-4 s is flagged by it: see the test below)."""
     return jm.simulate(plant, gains, reference, q0, qd0, t_final, dt, controller=controller, loads=loads,
-                       save_every=save_every)
+                       save_every=save_every, step_check=step_check)
 
 
 def floats(params):
@@ -92,6 +93,18 @@ def engine_run(name):
                       jm.Loads(slider_force=jnp.asarray(case["load"], float), **FRICTION), case["save_every"])
     assert traj.status_message() == "ok"
     return traj
+
+
+def test_engine_flags_the_unresolved_boundary_layer():
+    """The quick-return case's RK4 step (2e-4 s) is beyond the limit of its boundary layer's mode: status unstable step."""
+    case, (p, c) = CASES["quick_return"], models("quick_return")
+    nominal = jm.mechanism("quick_return")
+    traj = run_engine(nominal.with_params(**p), nominal.with_params(**c), jm.Gains(**GAINS),
+                      jm.setpoint(nominal.geometry.q_target[0], LAMBDA_D), [nominal.geometry.q0[0]], [case["qd0"]],
+                      case["t_final"], case["dt"], jm.Loads(slider_force=jnp.asarray(case["load"], float), **FRICTION),
+                      case["save_every"], step_check=True)
+    assert int(traj.status) == jm.Status.UNSTABLE_STEP, traj.status_message()
+    assert float(traj.status_rate) * case["dt"] > 2.785 and float(traj.safe_dt) < case["dt"]
 
 
 def fields(traj):

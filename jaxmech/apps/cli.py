@@ -89,7 +89,7 @@ def _add_gains(parser, names=("Lambda", "K", "eps", "alpha_bar", "alpha")):
 def build_parser() -> argparse.ArgumentParser:
     from .. import paper
     from ..mechanisms import GEOMETRIES
-    from ..simulate import STABILITY_LIMIT
+    from ..integrators import INTEGRATORS
 
     names = list(GEOMETRIES)
     p = _Parser(prog="jaxmech", description="Differentiable force/motion sliding-mode control of planar mechanisms (JAX).",
@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     num.add_argument("--dt", type=float, default=None,
                      help="fixed step [s] (default: 1 ms, or less where the sliding mode is stiff: the largest of "
                           "1, 2, 5·10⁻ᵏ s within half the integrator's stability limit, e.g. 0.2 ms for the toggle)")
-    num.add_argument("--integrator", choices=list(STABILITY_LIMIT), default="rk4", help="fixed-step integrator (default rk4)")
+    num.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4", help="fixed-step integrator (default rk4)")
     num.add_argument("--save-dt", type=float, default=paper.SAVE_DT,
                      help=f"output sample interval [s] (default {paper.SAVE_DT:g})")
     num.add_argument("--out", default=None, help="output folder (default ./out/simulate-MECH)")
@@ -261,13 +261,16 @@ def _at_least(value, flag, low):
     return value
 
 
-def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None):
-    """``(dt, save_every)`` after checking the horizon, the step and the sample interval."""
+def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None, **closed_loop):
+    """``(dt, save_every)`` after checking the horizon, the step and the sample interval.
+
+    No ``dt``: :func:`jaxmech.suggested_dt` for the closed loop (``closed_loop``: its gains, reference,
+    loads, switching), which accounts for the boundary layer's rate."""
     from ..simulate import check_horizon, save_stride, suggested_dt
 
     _positive(t_final, "t-final")
     if dt is None:
-        dt = suggested_dt(mech, q_start, q_end, integrator)
+        dt = suggested_dt(mech, q_start, q_end, integrator, t_final=t_final, **closed_loop)
     _positive(dt, "dt")
     save_every = 1 if save_dt is None else save_stride(t_final, dt, _positive(save_dt, "save-dt"))
     check_horizon(t_final, dt, save_every)
@@ -336,7 +339,6 @@ def _cmd_simulate(args) -> int:
         ref = quintic(q0, target, _positive(args.duration, "duration"), args.lambda_d)
     else:
         ref = periodic(target, args.amplitude, _positive(args.period, "period"), args.lambda_d)
-    dt, save_every = _step(mech, args.dt, q0, target, args.integrator, args.t_final, args.save_dt)
     has_loads = args.friction or args.viscous or args.slider_force
     _positive(args.friction, "friction", strict=False)
     _positive(args.viscous, "viscous", strict=False)
@@ -347,6 +349,8 @@ def _cmd_simulate(args) -> int:
                   smoothing=args.smoothing, friction=bool(args.friction or args.viscous)) if has_loads else None
     gains = _gains(args)
     check_gains(gains, mech, args.switching)
+    dt, save_every = _step(mech, args.dt, q0, target, args.integrator, args.t_final, args.save_dt, gains=gains,
+                           reference=ref, loads=loads, switching=args.switching)
     out = _output(args.out or Path("out") / f"simulate-{mech.name}")
 
     n_steps = round(args.t_final / dt)
@@ -428,7 +432,7 @@ def _cmd_montecarlo(args) -> int:
     check_assembly(mech, geo.q0)
     gains = _gains(args)
     check_gains(gains, mech)
-    dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final)
+    dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, gains=gains)
     out = _output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
     print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s), dt = {dt:g} s ...", file=sys.stderr)
@@ -470,7 +474,7 @@ def _cmd_animate(args) -> int:
     target = geo.q_target[0] if args.target is None else args.target
     gains = _gains(args)
     check_gains(gains, mech)
-    dt = suggested_dt(mech, geo.q0, target)
+    dt = suggested_dt(mech, geo.q0, target, gains=gains)
     frame_steps = max(1, round(1.0 / (args.fps * dt)))
     t_final = max(1, round(args.t_final / dt) // frame_steps) * frame_steps * dt
     traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps)

@@ -1,0 +1,78 @@
+"""Step-size safety (issue 15 item 1): the in-rollout check against what the step really does."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxmech as jm
+from jaxmech import integrators, stability
+
+GAINS = jm.Gains()
+T_FINAL = 0.2  # the toggle's fastest layer mode (4e3 1/s) is at t = 0.18 s on the paper move
+DTS = tuple(T_FINAL / n for n in (400, 320, 280, 250))  # 0.5-0.8 ms: around RK4's limit 2.785 / rate of its sliding mode
+PER_DT = 64
+
+
+def _toggle_runs(dt, scales, step_check):
+    nominal = jm.mechanism("toggle")
+    ref = jm.setpoint(5.76, 15.0)
+
+    def one(s):
+        plant = nominal.with_params(**{k: nominal.params[k] * s[i] for i, k in enumerate(nominal.geometry.masses)})
+        return jm.simulate(plant, GAINS, ref, [4.712], [0.0], T_FINAL, dt, controller=nominal,
+                           step_check=step_check)
+
+    return jax.vmap(one)(scales)
+
+
+def test_monte_carlo_near_the_limit_flags_exactly_the_wrong_runs():
+    """256 toggles (masses ±20 %, dt around the limit): every run more than 1e-3 rad from the same run at dt/10
+    is flagged unstable step, none that agrees within 1e-5 rad is."""
+    rng = np.random.default_rng(0)
+    nominal = jm.mechanism("toggle")
+    wrong, right, flagged_wrong, flagged_right = 0, 0, 0, 0
+    for dt in DTS:
+        scales = jnp.asarray(rng.uniform(0.8, 1.2, (PER_DT, len(nominal.geometry.masses))))
+        checked = _toggle_runs(dt, scales, True)
+        plain = _toggle_runs(dt, scales, False)
+        fine = _toggle_runs(dt / 10, scales, False)
+        stride = (fine.t.shape[1] - 1) // (plain.t.shape[1] - 1)
+        np.testing.assert_allclose(np.asarray(fine.t[0, ::stride]), np.asarray(plain.t[0]), atol=1e-12)
+        diff = np.abs(np.asarray(plain.q[:, :, 0]) - np.asarray(fine.q[:, ::stride, 0])).max(axis=1)
+        flagged = np.asarray(checked.status) == jm.Status.UNSTABLE_STEP
+        assert not (np.asarray(plain.status) == jm.Status.UNSTABLE_STEP).any()  # step_check=False: never flagged
+        wrong += int((diff > 1e-3).sum())
+        right += int((diff < 1e-5).sum())
+        flagged_wrong += int((flagged & (diff > 1e-3)).sum())
+        flagged_right += int((flagged & (diff < 1e-5)).sum())
+        # the flagged runs report their rate and a safe step that makes the step stable there
+        rate, safe = np.asarray(checked.status_rate)[flagged], np.asarray(checked.safe_dt)[flagged]
+        assert np.all(safe < dt) and np.all(np.abs(safe * rate - stability.REAL_LIMIT["rk4"]) < 1e-6 * safe * rate)
+    print(f"wrong {wrong} (flagged {flagged_wrong}), right {right} (flagged {flagged_right})")
+    assert wrong > 20 and right > 20  # both kinds are in the sample
+    assert flagged_wrong == wrong
+    assert flagged_right == 0
+
+
+def test_stability_functions_and_limits():
+    """R(z) of each registered method against its one-step matrix on ẏ = λy (as q̈ = λ q̇), and the real-axis limits."""
+    for name in ("euler", "heun", "rk4", "ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43"):
+        for z in (-0.5, -2.0, -2.7, -10.0):
+            M = integrators.amplification(name, jnp.zeros((1, 1)), jnp.full((1, 1), z), 1.0)
+            assert abs(float(M[1, 1]) - float(np.real(integrators.STABILITY[name](z)))) < 1e-12 * max(1.0, abs(float(M[1, 1])))
+    for name, x in stability.REAL_LIMIT.items():
+        if name in stability._POLYNOMIALS:
+            assert abs(float(stability._abs_polynomial(stability._POLYNOMIALS[name], jnp.asarray(-x), jnp.asarray(0.0))) - 1) < 1e-12
+    # the linearly implicit methods are stable on every decaying mode: never flagged
+    assert not bool(stability.unstable("rodas4", jnp.full((1, 1), -1e8), jnp.full((1, 1), -1e5), 1e-3))
+    assert bool(stability.unstable("rk4", jnp.zeros((1, 1)), jnp.full((1, 1), -3000.0), 1e-3))
+    assert not bool(stability.unstable("rk4", jnp.zeros((1, 1)), jnp.full((1, 1), -2700.0), 1e-3))
+
+
+def test_layer_slope_is_in_the_check():
+    """The quick-return at 1 ms: its states are outside the boundary layer (sat's slope 0), but the layer's mode
+    (up to 1.4e6 1/s) is what the step fails to resolve: flagged, with the layer's rate."""
+    qr = jm.mechanism("quick_return")
+    tr = jm.simulate(qr, GAINS, jm.setpoint(4.712, 15.0), [np.pi], [0.0], 0.5, 1e-3)
+    assert int(tr.status) == jm.Status.UNSTABLE_STEP, tr.status_message()
+    assert float(tr.status_rate) > 1e4
