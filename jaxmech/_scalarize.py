@@ -24,6 +24,7 @@ raise :class:`Unsupported`; :func:`scalarize` then falls back to the original fu
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import threading
@@ -40,6 +41,19 @@ from . import trig
 
 class Unsupported(NotImplementedError):
     """The jaxpr holds a primitive that :func:`scalarize` has no rule for."""
+
+
+@contextlib.contextmanager
+def native_transcendentals():
+    """Within this block :func:`scalarize` emits XLA's own ``sin``, ``cos``, ``asin``, ``acos``, ``atan2``
+    (one instruction each) instead of :mod:`jaxmech.trig`'s polynomials: for counting a model's
+    operations (``benchmarks/opcount.py``), not for speed (XLA:CPU calls libm once per element)."""
+    before = getattr(_local, "native", False)
+    _local.native = True
+    try:
+        yield
+    finally:
+        _local.native = before
 
 
 def scalarize(fun):
@@ -142,7 +156,7 @@ def _key(x):
 def _apply(prim, params, args, dtype):
     """One scalar operation, memoised on its operands (so each ``sin θ`` is computed once)."""
     try:
-        key = (prim.name, None if params is None else tuple(sorted(params.items())), tuple(_key(a) for a in args))
+        key = (prim.name, tuple(sorted(params.items())) if params else None, tuple(_key(a) for a in args))
         hash(key)
     except TypeError:  # an unhashable parameter: no memo
         return _apply_new(prim, params, args, dtype)
@@ -178,20 +192,174 @@ def _apply_new(prim, params, args, dtype):
             if _is_const(b) and b == 0:
                 return a
             if _is_const(a) and a == 0:
-                return lax.neg(b)
+                return _op("neg", b)
         elif name == "div" and _is_const(b) and b == 1:
             return a
+        # signs folded exactly (IEEE negation is exact): −1·x = −x, (−a)(−b) = ab, a + (−c) = a − c, a − (−c) = a + c
+        na, nb = _negated(a), _negated(b)
+        if name == "mul":
+            if _is_const(a) and a == -1:
+                return _op("neg", b)
+            if _is_const(b) and b == -1:
+                return _op("neg", a)
+            if na is not None and nb is not None:
+                return _op("mul", na, nb)
+        elif name in ("add", "add_any"):
+            if nb is not None:
+                return _op("sub", a, nb)
+            if na is not None:
+                return _op("sub", b, na)
+        elif name == "sub" and nb is not None:
+            return _op("add", a, nb)
+        elif name == "div" and na is not None and nb is not None:
+            return _op("div", na, nb)
+        if name == "div" and np.issubdtype(dtype, np.floating) and not (_is_const(a) and a == 1):
+            # x/y as x·(1/y), the reciprocal shared by every quotient of y (1 ulp of rounding more): a
+            # reciprocal of a parameter is one scalar operation per batch, not a division per sample, and
+            # fewer divisions mean fewer of the kernel boundaries XLA:CPU draws at them
+            return _op("mul", a, _op("div", np.ones((), dtype)[()], b))
+    if name == "neg" and _negated(args[0]) is not None:
+        return _negated(args[0])
+    if name == "is_finite":
+        # exact: asin u and acos u are finite iff |u| ≤ 1, atan2(y, w) iff neither is NaN (its value unneeded)
+        origin = _local.cache.get(("origin", id(args[0])))
+        if origin is not None and origin[0] in ("asin", "acos"):
+            return _op("le", _op("abs", origin[1][0]), np.ones((), origin[1][0].dtype)[()])
+        if origin is not None and origin[0] == "atan2":
+            y, w = origin[1]
+            return _op("and", _op("eq", y, y), _op("eq", w, w))
+    if name in ("convert_element_type", "copy", "copy_p") and (name != "convert_element_type"
+                                                               or args[0].dtype == params["new_dtype"]):
+        return args[0]  # a no-op on a scalar (a weak type made strong): keep the value, and what made it
     if name == "select_n" and _is_const(args[0]):
         return args[1 + int(args[0])]
-    if name in _TRIG:
-        # materialised once: otherwise XLA copies the polynomial into every fusion that reads it
-        return lax.optimization_barrier(_TRIG[name](*args))
+    if name in ("sin", "cos"):
+        return _sin_cos(args[0], dtype)[0 if name == "sin" else 1]
+    if name in _TRIG and not getattr(_local, "native", False):
+        return _made(name, args, _TRIG[name](*args))
     if name == "add_any":
-        return lax.add(*args)
-    args = [jnp.asarray(a, dtype=np.asarray(a).dtype) if _is_const(a) else a for a in args]
+        return _made("add", args, lax.add(*args))
+    operands = [jnp.asarray(a, dtype=np.asarray(a).dtype) if _is_const(a) else a for a in args]
     if params is None:  # an operation of this module's own (not a jaxpr equation)
-        return _LAX[name](*args)
-    return prim.bind(*args, **params)
+        return _made(name, args, _LAX[name](*operands))
+    return _made(name, args, prim.bind(*operands, **params))
+
+
+def _made(name, args, out):
+    """``out``, a value just computed from ``args``: remembered for the rewrites that look at producers."""
+    if name in _ORIGINS:
+        _local.cache[("origin", id(out))] = (name, args)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# sin and cos: one reduction per angle, and none for angles whose sine and cosine are algebraic
+# ---------------------------------------------------------------------------------------
+
+_ORIGINS = {"asin", "acos", "atan2", "neg", "add", "add_any", "sub"}  # results whose producer the trig rewrites look at
+
+
+def _op(name, *args):
+    """One scalar operation of this module's own, through :func:`_apply` (folded, memoised)."""
+    if name in ("le", "lt", "eq", "and"):
+        dtype = np.dtype(bool)
+    else:
+        operands = args[1:] if name == "select_n" else args
+        dtype = np.result_type(*(np.asarray(a).dtype if _is_const(a) else a.dtype for a in operands))
+    return _apply(_PRIMS[name], None, list(args), dtype)
+
+
+def _negated(x):
+    """``y`` when ``x = −y`` was made here, else ``None``."""
+    if _is_const(x):
+        return None
+    origin = _local.cache.get(("origin", id(x)))
+    return origin[1][0] if origin is not None and origin[0] == "neg" else None
+
+
+def _cheap(x) -> bool:
+    """Whether ``sin x`` and ``cos x`` cost no polynomial: constants, known pairs, inverse-trig results."""
+    if _is_const(x) or ("sincos", id(x)) in _local.cache:
+        return True
+    origin = _local.cache.get(("origin", id(x)))
+    return origin is not None and (origin[0] in ("asin", "acos", "atan2") or (origin[0] == "neg" and _cheap(origin[1][0])))
+
+
+def _sin_cos(x, dtype):
+    """``(sin x, cos x)``, memoised per ``x``, by exact identities where ``x``'s producer allows.
+
+    * ``x = asin u``: ``(u, √((1−u)(1+u)))``; ``x = acos u``: ``(√((1−u)(1+u)), u)`` (NaN for ``|u| > 1``, as
+      the inverse functions);
+    * ``x = atan2(y, w)``: ``(y/r, w/r)`` with ``r = √(w² + y²)`` (``r = 0``: ``(y, ±1)``, as ``atan2`` there);
+    * ``x = −a``: ``(−sin a, cos a)``; ``x = a ± b`` with the pair of ``a`` or of ``b`` cheap: the addition theorems;
+    * otherwise :func:`jaxmech.trig.sin_cos`, one Cody–Waite reduction for both.
+
+    The identities hold exactly; in floating point they agree with the functions to a few ulp, and a
+    mechanism whose dependent angles come from ``asin``/``acos``/``atan2`` needs no polynomial for them.
+    """
+    if _is_const(x):
+        with jax.ensure_compile_time_eval():
+            v = jnp.asarray(x)
+            return np.asarray(lax.sin(v), dtype)[()], np.asarray(lax.cos(v), dtype)[()]
+    key = ("sincos", id(x))
+    hit = _local.cache.get(key)
+    if hit is not None:
+        return hit[0]
+    one = np.ones((), dtype)[()]
+    origin = _local.cache.get(("origin", id(x)))
+    pair = None
+    if origin is not None:
+        op, args = origin
+        if op in ("asin", "acos"):
+            u = args[0]
+            root = _op("sqrt", _op("mul", _op("sub", one, u), _op("add", one, u)))
+            inside = _op("select_n", _op("le", _op("abs", u), one), np.asarray(np.nan, dtype)[()], u)
+            pair = (inside, root) if op == "asin" else (root, inside)
+        elif op == "atan2":
+            y, w = args
+            r = _op("sqrt", _op("add", _op("mul", w, w), _op("mul", y, y)))
+            zero_r = _op("eq", r, _zero(dtype))
+            r_safe = _op("select_n", zero_r, r, one)
+            sign_w = _op("select_n", _op("lt", w, _zero(dtype)), one, -one)  # atan2(±0, w) = ±0 or ±π
+            pair = (_op("div", y, r_safe), _op("select_n", zero_r, _op("div", w, r_safe), sign_w))
+        elif op == "neg":
+            sa, ca = _sin_cos(args[0], dtype)
+            pair = (_op("neg", sa), ca)
+        elif op in ("add", "sub") and (_cheap(args[0]) or _cheap(args[1])):
+            (sa, ca), (sb, cb) = _sin_cos(args[0], dtype), _sin_cos(args[1], dtype)
+            if op == "add":
+                pair = (_op("add", _op("mul", sa, cb), _op("mul", ca, sb)), _op("sub", _op("mul", ca, cb), _op("mul", sa, sb)))
+            else:
+                pair = (_op("sub", _op("mul", sa, cb), _op("mul", ca, sb)), _op("add", _op("mul", ca, cb), _op("mul", sa, sb)))
+    if pair is None and getattr(_local, "native", False):
+        pair = (lax.sin(x), lax.cos(x))
+    if pair is None:
+        pair = _materialised(trig.sin_cos(x), x)
+    _local.cache[key] = (pair, x)
+    return pair
+
+
+def _materialised(values, x):
+    """``values``, stacked and divided by a run-time 1 (``0·x + 1``: exact; NaN where ``x`` is not finite, as they are).
+
+    XLA:CPU fuses a chain of cheap elementwise operations (a polynomial) into every kernel that reads
+    it, copying it, and it drops ``optimization_barrier`` before fusion.  A floating-point division is
+    "expensive" and never copied: the stack of values it divides is computed once, by one kernel, and
+    read from memory by the rest (measured: the quick-return's right-hand side computed the crank's
+    sine and cosine in six kernels without it).
+    """
+    one = lax.add(lax.mul(x, jnp.zeros((), x.dtype)), jnp.ones((), x.dtype))
+    stacked = jnp.stack(values) / one  # one kernel writes them all
+    return tuple(stacked[i] for i in range(len(values)))
+
+
+def materialised(x):
+    """``x / (0·x + 1)``: the same values (NaN where ``x`` is infinite), computed once.
+
+    For the output of a fused function that several kernels read (the right-hand side inside an
+    unrolled RK4 step): XLA:CPU would otherwise copy its cheap arithmetic into each of them.
+    """
+    return x / (x * jnp.zeros((), x.dtype) + jnp.ones((), x.dtype))
 
 
 def _elementwise(eqn, ins):
@@ -201,8 +369,13 @@ def _elementwise(eqn, ins):
     return _obj(shape, [_apply(eqn.primitive, eqn.params, [x[idx] for x in ins], dtype) for idx in np.ndindex(shape)])
 
 
-_TRIG = {"sin": trig.sin, "cos": trig.cos, "asin": trig.arcsin, "acos": trig.arccos, "atan2": trig.arctan2}
-_LAX = {"add": lax.add, "mul": lax.mul, "max": lax.max, "min": lax.min, "select_n": lax.select_n}
+_TRIG = {"asin": trig.arcsin, "acos": trig.arccos, "atan2": trig.arctan2}  # sin and cos: _sin_cos
+_LAX = {"add": lax.add, "mul": lax.mul, "max": lax.max, "min": lax.min, "select_n": lax.select_n, "sub": lax.sub,
+        "div": lax.div, "neg": lax.neg, "abs": lax.abs, "sqrt": lax.sqrt, "le": lax.le, "lt": lax.lt, "eq": lax.eq,
+        "and": lax.bitwise_and, "or": lax.bitwise_or}
+_PRIMS = {"add": lax.add_p, "mul": lax.mul_p, "sub": lax.sub_p, "div": lax.div_p, "neg": lax.neg_p, "abs": lax.abs_p,
+          "sqrt": lax.sqrt_p, "le": lax.le_p, "lt": lax.lt_p, "eq": lax.eq_p, "select_n": lax.select_n_p,
+          "and": lax.and_p}
 
 _ELEMENTWISE = {
     "abs", "acos", "acosh", "add", "add_any", "and", "asin", "asinh", "atan", "atan2", "atanh", "cbrt", "ceil",
@@ -376,6 +549,8 @@ _RULES = {
     "reduce_max": _reduce(_fold(lax.max_p)),
     "reduce_min": _reduce(_fold(lax.min_p)),
     "reduce_prod": _reduce(_fold(lax.mul_p)),
+    "reduce_and": _reduce(_fold(lax.and_p)),
+    "reduce_or": _reduce(_fold(lax.or_p)),
     "broadcast_in_dim": _broadcast_in_dim,
     "reshape": lambda eqn, x, *dyn: x.reshape(eqn.params["new_sizes"]),
     "squeeze": lambda eqn, x: np.squeeze(x, axis=tuple(eqn.params["dimensions"])) if x.ndim else x,

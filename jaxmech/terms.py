@@ -25,15 +25,8 @@ import jax
 import jax.numpy as jnp
 
 from . import _linalg
-from .kinematics import constraint_jacobian, full_coordinates, velocity_map_at
+from .kinematics import body_coordinates, constraint_jacobian, full_coordinates, velocity_map_at
 from .model import Array, Mechanism
-
-
-def _body_coordinates(mech: Mechanism):
-    def coords(Q):
-        return jnp.stack([jnp.stack([b.x, b.y, b.angle]) for b in mech.geometry.bodies(Q, mech.params, mech.formulation)])
-
-    return coords
 
 
 def _body_inertias(mech: Mechanism, Q):
@@ -48,7 +41,7 @@ def mass_matrix(mech: Mechanism, Q) -> Array:
     (38), (46) print ``−M`` (``docs/paper-errata.md``, item 1).
     """
     Q = jnp.asarray(Q)
-    J = jax.jacfwd(_body_coordinates(mech))(Q)  # (bodies, 3, n)
+    J = jax.jacfwd(lambda Q_: body_coordinates(mech, Q_))(Q)  # (bodies, 3, n)
     mass, inertia = _body_inertias(mech, Q)
     weights = jnp.stack([mass, mass, inertia], axis=-1)  # (bodies, 3)
     return jnp.einsum("bk,bki,bkj->ij", weights, J, J)

@@ -105,6 +105,19 @@ def _sin_cos(x):
 
 
 @jax.custom_jvp
+def sin_cos(x):
+    """``(sin x, cos x)`` from one argument reduction (vectorisable; each as :func:`sin` and :func:`cos`)."""
+    return _sin_cos(x)
+
+
+@sin_cos.defjvp
+def _sin_cos_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    s, c = sin_cos(x)
+    return (s, c), (c * t, -s * t)
+
+
+@jax.custom_jvp
 def sin(x):
     """``sin x`` (vectorisable on XLA:CPU; same values as ``jnp.sin`` to 1 ulp)."""
     return _sin_cos(x)[0]
@@ -140,18 +153,27 @@ _AT = (3.33333333333329318027e-01, -1.99999999998764832476e-01, 1.42857142725034
 _PI_LO = 1.2246467991473531772e-16  # π − fl(π)
 
 
+def _select(conditions, choices, default):
+    """``jnp.select`` as nested ``where`` (the first true condition wins): elementwise, so XLA fuses it
+    (``jnp.select`` reduces over a stacked axis, which splits the fused loop and duplicates its inputs)."""
+    out = default
+    for c, x in zip(reversed(conditions), reversed(choices)):
+        out = jnp.where(c, x, out)
+    return out
+
+
 def _atan_nonneg(a):
     """``atan(a)`` for ``a ≥ 0`` (fdlibm's reduction with selects instead of branches), float64."""
     k = jnp.where(a < 7 / 16, -1, jnp.where(a < 11 / 16, 0, jnp.where(a < 19 / 16, 1, jnp.where(a < 39 / 16, 2, 3))))
-    num = jnp.select([k == 0, k == 1, k == 2, k == 3], [2.0 * a - 1.0, a - 1.0, a - 1.5, -jnp.ones_like(a)], a)
-    den = jnp.select([k == 0, k == 1, k == 2, k == 3], [2.0 + a, a + 1.0, 1.0 + 1.5 * a, a], jnp.ones_like(a))
+    num = _select([k == 0, k == 1, k == 2, k == 3], [2.0 * a - 1.0, a - 1.0, a - 1.5, -jnp.ones_like(a)], a)
+    den = _select([k == 0, k == 1, k == 2, k == 3], [2.0 + a, a + 1.0, 1.0 + 1.5 * a, a], jnp.ones_like(a))
     x = num / den
     z = x * x
     w = z * z
     s1 = z * (_AT[0] + w * (_AT[2] + w * (_AT[4] + w * (_AT[6] + w * (_AT[8] + w * _AT[10])))))
     s2 = w * (_AT[1] + w * (_AT[3] + w * (_AT[5] + w * (_AT[7] + w * _AT[9]))))
-    hi = jnp.select([k == i for i in range(4)], list(_ATAN_HI), 0.0)
-    lo = jnp.select([k == i for i in range(4)], list(_ATAN_LO), 0.0)
+    hi = _select([k == i for i in range(4)], list(_ATAN_HI), 0.0)
+    lo = _select([k == i for i in range(4)], list(_ATAN_LO), 0.0)
     return jnp.where(k < 0, x - x * (s1 + s2), hi - ((x * (s1 + s2) - lo) - x))
 
 
@@ -166,7 +188,7 @@ def _atan2(y, x):
     t = _atan_nonneg(ratio)
     steep, left = ay > ax, jnp.signbit(x)
     pio2, pio2_lo = _ATAN_HI[3], _ATAN_LO[3]
-    t = jnp.select([steep & ~left, steep & left, left],  # π/2 − t, π/2 + t, π − t (hi + lo parts)
+    t = _select([steep & ~left, steep & left, left],  # π/2 − t, π/2 + t, π − t (hi + lo parts)
                    [pio2 - (t - pio2_lo), pio2 + (t + pio2_lo), np.pi - (t - _PI_LO)], t)
     t = jnp.where(jnp.isnan(x) | jnp.isnan(y), jnp.nan, t)
     return jnp.where(jnp.signbit(y), -t, t)
