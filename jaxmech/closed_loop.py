@@ -34,10 +34,10 @@ import jax.numpy as jnp
 
 from . import _linalg
 from .control import Gains, as_matrix, control, sliding_surface, switch
-from .dynamics import NEWTON_STEPS, _rows, applied_force, solve_loads
+from .dynamics import _rows, applied_force, friction_loop, solve_loads
 from .kinematics import ManifoldKinematics, manifold_kinematics, slider_positions
 from .lean import Force, PlantResponse, body_sums, force, quadratic
-from .loads import Loads, friction_force
+from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference, evaluate
 from .terms import accelerations, model_terms
@@ -199,17 +199,7 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
         else:
             a_N = -_rows(dyn.multipliers(G0 + Phi_F @ E0, sums_g), rows)
             B_N = -_rows(dyn.response(Jx, sums_g) + dyn.response(Phi_F, sums_g) @ E1, rows)
-        v_s = Jx.reduced.T @ qd  # slider velocities ∂x_s/∂Q L q̇
-        mu = jnp.broadcast_to(loads.coulomb, (ns,))
-        slip = jnp.tanh(v_s / loads.smoothing)
-        visc = jnp.broadcast_to(loads.viscous, (ns,)) * v_s
-        N = a_N - B_N @ visc
-        for _ in range(NEWTON_STEPS):
-            residual = N - a_N - B_N @ friction_force(loads, N, v_s)
-            jac = jnp.eye(ns, dtype=dtype) + B_N * (mu * jnp.sign(N) * slip)[None, :]
-            N = N - _linalg.solve(jac, residual)
-        normal = N
-        friction = friction_force(loads, N, v_s)
+        normal, friction = friction_loop(loads, a_N, B_N, Jx.reduced.T @ qd)  # v_s = ∂x_s/∂Q L q̇
         lam_c = E0 + E1 @ friction
         G_motion = G0 + Jx @ friction
     if shared:  # Lᵀ Φᵀ = 0 and P Φᵀ = I: λ_c moves nothing and adds to λ one for one

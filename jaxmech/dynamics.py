@@ -100,21 +100,28 @@ def solve_loads(
         # normal force N = -λ_guide[rows], affine in the friction forces F: N = a + B F
         a = -_rows(gt.P @ (G0 - gt.bias) + gt.P @ Phi_c.T @ E0, geo.guide_rows)
         B = -_rows(gt.P @ Jx.T + gt.P @ Phi_c.T @ E1, geo.guide_rows)
-        v = Jx @ terms.Qd
-        mu = jnp.broadcast_to(loads.coulomb, (ns,))
-        slip = jnp.tanh(v / loads.smoothing)
-        visc = jnp.broadcast_to(loads.viscous, (ns,)) * v
-        N = a - B @ visc
-        for _ in range(NEWTON_STEPS):
-            residual = N - a - B @ friction_force(loads, N, v)
-            jac = jnp.eye(ns, dtype=dtype) + B * (mu * jnp.sign(N) * slip)[None, :]
-            N = N - _linalg.solve(jac, residual)
-        normal = N
-        friction = friction_force(loads, N, v)
+        normal, friction = friction_loop(loads, a, B, Jx @ terms.Qd)
     lam_c = E0 + E1 @ friction
     G = G0 + Jx.T @ friction + Phi_c.T @ lam_c
     lam = terms.P @ (G - terms.bias)
     return LoopSolution(G, lam, lam_c if feedback is not None else jnp.zeros((m,), dtype), friction, normal)
+
+
+def friction_loop(loads: Loads, a, B, v):
+    """``(N, F)`` solving ``N = a + B F(N, v)`` with ``F`` the friction of :func:`~jaxmech.loads.friction_force`.
+
+    ``a, B``: the guide normal forces' affine dependence on the friction forces; ``v``: the slider
+    velocities.  Newton's method on the piecewise-linear equation, :data:`NEWTON_STEPS` steps.
+    """
+    ns = v.shape[0]
+    mu = jnp.broadcast_to(loads.coulomb, (ns,))
+    slip = jnp.tanh(v / loads.smoothing)
+    N = a - B @ (jnp.broadcast_to(loads.viscous, (ns,)) * v)
+    for _ in range(NEWTON_STEPS):
+        residual = N - a - B @ friction_force(loads, N, v)
+        jac = jnp.eye(ns, dtype=v.dtype) + B * (mu * jnp.sign(N) * slip)[None, :]
+        N = N - _linalg.solve(jac, residual)
+    return N, friction_force(loads, N, v)
 
 
 def _solve_open_loop(mech, q, qd, U, loads):

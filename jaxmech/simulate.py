@@ -20,11 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg, _precision
-from ._scalarize import scalarize
+from ._scalarize import materialised, scalarize
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
 from .integrators import INTEGRATORS
-from .kinematics import check_assembly, placement, velocity_map
+from .kinematics import check_assembly, placement, same_kinematics, velocity_map
 from .loads import Loads
 from .model import Mechanism, all_concrete, unknown_name
 from .reference import KINDS, Reference
@@ -108,16 +108,23 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
     maybe_fused = scalarize if fuse else (lambda fn: fn)
-    # the right-hand side and the per-step check run 4 and 1 times a step: fused.  The observation
-    # runs once per saved sample and has many outputs; fused it compiles twice as long and runs
-    # slower (the toggle at B = 1: 111 against 45 µs a step with save_every = 1), so it stays as written.
+    # the right-hand side, the per-step check and the observation are fused (the lean closed loop's
+    # observation fused: slider-crank, B = 1,024, 3.7x the throughput with save_every = 1).  The check
+    # fused sees that only whether σ(q) is finite is needed: for asin/acos/atan2 a test of their arguments.
     rhs = maybe_fused(acceleration)
     placed = maybe_fused(placement)
+    observed = maybe_fused(observe)
+    if fuse:  # each stage's q̈ computed once (XLA would copy the fused arithmetic into every reader)
+        def f(t_, q_, qd_):
+            return materialised(rhs(system, t_, q_, qd_))
+    else:
+        def f(t_, q_, qd_):
+            return rhs(system, t_, q_, qd_)
 
     def one_step(carry, _):
         q, qd, k, status, t_status = carry
         t = k * dt
-        q_new, qd_new = step(lambda t_, q_, qd_: rhs(system, t_, q_, qd_), t, (q, qd), dt)
+        q_new, qd_new = step(f, t, (q, qd), dt)
         exists, regular = placed(system.plant, q_new)
         finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & exists
         new_status = jnp.where(finite, jnp.where(regular, Status.OK, Status.SINGULAR), Status.NON_FINITE)
@@ -134,7 +141,7 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     def save_block(carry, index):
         t = carry[2] * dt
         q, qd = carry[0], carry[1]
-        obs = observe(system, t, q, qd)
+        obs = observed(system, t, q, qd)
         advance = lambda c: jax.lax.scan(step_fn, c, None, length=save_every)[0]  # noqa: E731
         carry = jax.lax.cond(index < n_save - 1, advance, lambda c: c, carry)
         return carry, dict(t=t, q=q, qd=qd, **obs._asdict())
@@ -144,7 +151,7 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     return out, final[3], final[4]
 
 
-STABILITY_LIMIT = {"rk4": 2.78, "heun": 2.0, "euler": 2.0, "semi_implicit_euler": 2.0}
+STABILITY_LIMIT = {"rk4": 2.78, "rk4_scan": 2.78, "heun": 2.0, "euler": 2.0, "semi_implicit_euler": 2.0}
 """``dt·rate`` beyond which each integrator is unstable on a decaying mode ``ẋ = −rate·x``."""
 
 
@@ -257,12 +264,14 @@ def simulate(
         save_every: keep every k-th step (decimation); :func:`save_stride` picks one.
         regressor: ``"reference"`` (Slotine–Li, default) or ``"desired"`` (Eq. 37).
         switching: ``"sat"`` (default), ``"tanh"`` or ``"sign"``.
-        integrator: ``"rk4"`` (default), ``"euler"``, ``"semi_implicit_euler"``, ``"heun"``.
+        integrator: ``"rk4"`` (default), ``"rk4_scan"`` (its stages in a ``lax.scan``: compiles faster,
+            runs slower), ``"euler"``, ``"semi_implicit_euler"``, ``"heun"``.
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
-        fuse: evaluate the right-hand side unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`),
-            which XLA fuses and vectorises over a batch; ``False`` runs the array code as written.
-            Same values to round-off.
+        fuse: evaluate the closed loop (:mod:`jaxmech.closed_loop`: right-hand side, step check and
+            observation) unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`), which XLA fuses and
+            vectorises over a batch; ``False`` runs the same closed loop as array code.  Same values to
+            round-off.
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -302,7 +311,8 @@ def simulate(
                     f"{STABILITY_LIMIT[integrator]}; use dt <= {suggested_dt(plant, q0, reference.q_end, integrator):g}",
                     stacklevel=2,
                 )
-    system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching)
+    shared = controller is not None and same_kinematics(plant, controller)  # a model differing only in masses
+    system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching, shared)
     out, status, t_status = _rollout(
         system, q0, qd0, jnp.asarray(dt, dtype), integrator=integrator, n_save=n_steps // save_every + 1,
         save_every=save_every, checkpoint=checkpoint, fuse=fuse,
