@@ -317,10 +317,18 @@ def _sin_cos(x, dtype):
             pair = (inside, root) if op == "asin" else (root, inside)
         elif op == "atan2":
             y, w = args
+            # scaled by a power of two (exact) where w² + y² would underflow or overflow
+            size = _op("max", _op("abs", w), _op("abs", y))
+            scale = _op("select_n", _op("lt", size, np.asarray(2.0 ** -500, dtype)[()]), one,
+                        np.asarray(2.0 ** 600, dtype)[()])
+            scale = _op("select_n", _op("lt", np.asarray(2.0 ** 500, dtype)[()], size), scale,
+                        np.asarray(2.0 ** -600, dtype)[()])
+            y, w = _op("mul", y, scale), _op("mul", w, scale)
             r = _op("sqrt", _op("add", _op("mul", w, w), _op("mul", y, y)))
             zero_r = _op("eq", r, _zero(dtype))
             r_safe = _op("select_n", zero_r, r, one)
-            sign_w = _op("select_n", _op("lt", w, _zero(dtype)), one, -one)  # atan2(±0, w) = ±0 or ±π
+            # atan2(±0, ±0) is ±0 or ±π: the cosine is the sign of w, −0 included (1/−0 = −∞)
+            sign_w = _op("select_n", _op("lt", _op("div", one, w), _zero(dtype)), one, -one)
             pair = (_op("div", y, r_safe), _op("select_n", zero_r, _op("div", w, r_safe), sign_w))
         elif op == "neg":
             sa, ca = _sin_cos(args[0], dtype)
@@ -373,7 +381,7 @@ _TRIG = {"asin": trig.arcsin, "acos": trig.arccos, "atan2": trig.arctan2}  # sin
 _LAX = {"add": lax.add, "mul": lax.mul, "max": lax.max, "min": lax.min, "select_n": lax.select_n, "sub": lax.sub,
         "div": lax.div, "neg": lax.neg, "abs": lax.abs, "sqrt": lax.sqrt, "le": lax.le, "lt": lax.lt, "eq": lax.eq,
         "and": lax.bitwise_and, "or": lax.bitwise_or}
-_PRIMS = {"add": lax.add_p, "mul": lax.mul_p, "sub": lax.sub_p, "div": lax.div_p, "neg": lax.neg_p, "abs": lax.abs_p,
+_PRIMS = {"add": lax.add_p, "mul": lax.mul_p, "max": lax.max_p, "sub": lax.sub_p, "div": lax.div_p, "neg": lax.neg_p, "abs": lax.abs_p,
           "sqrt": lax.sqrt_p, "le": lax.le_p, "lt": lax.lt_p, "eq": lax.eq_p, "select_n": lax.select_n_p,
           "and": lax.and_p}
 
