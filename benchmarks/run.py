@@ -1,9 +1,17 @@
-"""jaxmech benchmarks: ``python benchmarks/run.py [--quick]``.
+"""jaxmech benchmarks: ``python benchmarks/run.py [--quick] [--float32] [--only a,b]``.
 
-Prints one table and writes ``benchmarks/results/<date>.json`` and ``benchmarks/results/latest.md``.
-Every timing is a median over repeats after a warm-up (compilation) call, with min and max;
-ratios are measured side by side in this one run.  Two host CPU devices are configured at
-start-up; "1 device" runs on the first alone.
+Prints each measurement as it goes, then one table of results and one of the project's speed
+goals (met or missed, with the measured value), and writes ``benchmarks/results/<date>.json``
+and ``benchmarks/results/latest.md``.  Every timing is a median over repeats after a warm-up
+(compilation) call; rows compared with each other are timed interleaved in this one run, so
+their ratios hold on a shared, noisy machine even where the absolute rates do not.  Two host
+CPU devices are configured at start-up; "1 device" runs on the first alone.
+
+Sections (``--only``): ``closed_form`` (jaxmech against the same closed loop written by hand in
+JAX, numpy and scipy), ``mechanisms`` (the three paper mechanisms side by side), ``single``
+(one interactive run), ``opcount`` (scalar operations per right-hand side), ``stiff`` (the
+stiff mechanisms at 1 ms), ``gradient``, ``memory``, ``montecarlo``, ``compile``, ``horizon``,
+``end_to_end`` (whole CLI commands).
 """
 
 from __future__ import annotations
@@ -34,14 +42,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import baselines  # noqa: E402
 
 import jaxmech as jm  # noqa: E402
+from jaxmech import paper  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 2e-4}
-GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
+VARIED = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB"}
+"""The mass each batch varies (±20 % across the batch)."""
 
 
 def timed(fn, repeats):
-    """(compile+first-call seconds, median, min, max of the following calls)."""
+    """(first-call seconds, median, min, max of the following calls)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
@@ -53,21 +62,47 @@ def timed(fn, repeats):
     return first, float(np.median(times)), float(np.min(times)), float(np.max(times))
 
 
-def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True, fuse=True):
-    """A jitted function of a batch of rod/slider masses -> final θ, sharded over ``devices``.
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median, min and max seconds of each (already compiled) callable, timed in turn so all see the same machine."""
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[k].append(time.perf_counter() - t0)
+    return {k: (float(np.median(v)), float(np.min(v)), float(np.max(v))) for k, v in times.items()}
+
+
+class Goals:
+    """The issue's speed targets, each checked against what this run measured."""
+
+    def __init__(self):
+        self.rows = []
+
+    def check(self, name, value, target, *, at_most=False, unit="×"):
+        met = value <= target if at_most else value >= target
+        self.rows.append({"goal": name, "value": value, "target": target, "at_most": at_most, "unit": unit, "met": met})
+        print(f"   goal {name}: {value:.4g}{unit} ({'≤' if at_most else '≥'} {target:g}{unit}) "
+              f"{'met' if met else 'MISSED'}", flush=True)
+
+
+def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True, integrator=None):
+    """A jitted function of a batch of masses -> final θ, sharded over ``devices``; ``make(B)`` binds a batch.
 
     ``nominal_controller``: the controller keeps the nominal model (a robustness study);
-    otherwise it knows each plant exactly (as the hand-written baselines do).
+    otherwise it knows each plant exactly (as the hand-written baselines do).  The full law runs:
+    the reference regressor, the multipliers and the force loop.
     """
-    key = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB"}[mech.name]
-    ref = jm.setpoint(mech.geometry.q_target, 15.0)
+    key = VARIED[mech.name]
+    ref = paper.reference(mech)
     q0 = jnp.asarray(mech.geometry.q0, dtype)
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), GAINS)
-    nominal_mech = jm.Mechanism(mech.geometry, mech.formulation, {k: jnp.asarray(v, dtype) for k, v in mech.params.items()})
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), paper.GAINS)
+    nominal = mech.with_params(**{k: jnp.asarray(v, dtype) for k, v in mech.params.items()})
+    options = {} if integrator is None else {"integrator": integrator}
 
     def one(m):
-        tr = jm.simulate(nominal_mech.with_params(**{key: m}), gains, ref, q0, jnp.zeros(1, dtype), steps * dt, dt,
-                         save_every=steps, controller=nominal_mech if nominal_controller else None, fuse=fuse)
+        tr = jm.simulate(nominal.with_params(**{key: m}), gains, ref, q0, jnp.zeros(1, dtype), steps * dt, dt,
+                         save_every=steps, controller=nominal if nominal_controller else None, **options)
         return tr.q[-1, 0]
 
     f = jax.vmap(one)
@@ -78,254 +113,307 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller
     else:
         sharding = jax.sharding.SingleDeviceSharding(devices[0])
     f = jax.jit(f)
-    nominal = float(mech.params[key])
 
     def make(B):
-        masses = jax.device_put(jnp.asarray(np.linspace(0.8, 1.2, B) * nominal, dtype), sharding)
+        masses = jax.device_put(jnp.asarray(spread_masses(mech, B), dtype), sharding)
         return lambda: f(masses)
 
     return make
 
 
-def forward_throughput(quick, rows):
-    steps = 100 if quick else 200
-    sizes = (1, 64) if quick else (1, 64, 1024, 16384)
-    dtypes = (jnp.float64,) if quick else (jnp.float64, jnp.float32)
-    devs = jax.devices()
-    for name in ("slider_crank",) if quick else ("slider_crank", "quick_return", "toggle"):
-        mech = jm.mechanism(name)
-        for dtype in (dtypes if name == "slider_crank" else dtypes[:1]):
-            for nd in (1, 2):
-                make = batch_runner(mech, steps, DT[name], devs[:nd], dtype)
-                for B in (sizes if name == "slider_crank" else sizes[:3]):
-                    if B < nd or (quick and nd == 2 and B == 1):
-                        continue
-                    first, med, lo, hi = timed(make(B), 3 if B <= 1024 else 1)
-                    rows.append({"bench": "forward", "mechanism": name, "dtype": jnp.dtype(dtype).name, "devices": nd,
-                                 "batch": B, "steps": steps, "dt": DT[name], "median_s": med, "min_s": lo, "max_s": hi,
-                                 "sample_steps_per_s": B * steps / med, "first_call_s": first})
-                    print(f"forward {name:13s} {jnp.dtype(dtype).name} dev={nd} B={B:6d}: "
-                          f"{B * steps / med / 1e6:8.3f} M sample-steps/s", flush=True)
+def spread_masses(mech, B):
+    return np.linspace(0.8, 1.2, B) * float(mech.params[VARIED[mech.name]])
 
 
-def baseline_comparison(quick, rows):
-    """Slider-crank, 2 s at dt = 1 ms, RK4, float64, B = 1024: jaxmech against numpy RK4 and scipy."""
-    B, t_final, dt = (64 if quick else 1024), 2.0, 1e-3
+def closed_form(args, rows, goals):
+    """Slider-crank, 2 s at 1 ms, masses varied, the controller knowing each plant, 2 devices (RK4, float64).
+
+    jaxmech's ``simulate`` (the whole law: reference regressor, multipliers, force loop) against the
+    same closed loop written by hand (``baselines.py``): in JAX compiled the fastest way found, in
+    numpy (vectorised RK4) and with scipy's ``solve_ivp`` in a loop.  Every baseline is checked to
+    reach the same θ(2 s) as jaxmech before it is timed.
+    """
+    t_final, dt = (0.2 if args.quick else 2.0), 1e-3
     steps = round(t_final / dt)
     mech = jm.mechanism("slider_crank")
-    masses = np.linspace(0.8, 1.2, B) * mech.params["m2"]
-    th0 = np.full(B, 4.712)
-    out = {}
-    for nd in (1, 2):
-        make = batch_runner(mech, steps, dt, jax.devices()[:nd], nominal_controller=False)
-        fn = make(B)
-        theta_jax = np.asarray(fn())
-        first, med, lo, hi = timed(fn, 3)
-        out[f"jaxmech_{nd}dev"] = (med, lo, hi)
-    theta_np = baselines.numpy_rk4(th0, 5.76, 5.0, 0.05, masses, t_final, dt)
-    err_np = float(np.abs(theta_np - theta_jax).max())
-    if err_np > 1e-9:
-        raise RuntimeError(f"numpy RK4 baseline disagrees with jaxmech by {err_np:.2e} rad: not the same closed loop")
-    _, med, lo, hi = timed(lambda: baselines.numpy_rk4(th0, 5.76, 5.0, 0.05, masses, t_final, dt), 1 if quick else 3)
-    out["numpy_rk4"] = (med, lo, hi)
-    n_sc = 4 if quick else 32
-    theta_sc = baselines.scipy_loop(th0[:n_sc], 5.76, 5.0, 0.05, masses[:n_sc], t_final)
-    err_sc = float(np.abs(theta_sc - theta_jax[:n_sc]).max())
-    if err_sc > 1e-5:
-        raise RuntimeError(f"scipy baseline disagrees with jaxmech by {err_sc:.2e} rad: not the same closed loop")
-    _, med, lo, hi = timed(lambda: baselines.scipy_loop(th0[:n_sc], 5.76, 5.0, 0.05, masses[:n_sc], t_final), 1)
-    scale = B / n_sc  # the loop is linear in the number of samples
-    out["scipy_solve_ivp_loop"] = (med * scale, lo * scale, hi * scale)
-    for k, (med, lo, hi) in out.items():
-        rows.append({"bench": "baseline", "method": k, "batch": B, "steps": steps, "median_s": med, "min_s": lo, "max_s": hi,
-                     "sample_steps_per_s": B * steps / med,
-                     "max_abs_theta_diff_vs_jaxmech": {"numpy_rk4": err_np, "scipy_solve_ivp_loop": err_sc}.get(k, 0.0),
-                     "note": f"scipy timed on {n_sc} samples, scaled to {B}" if k.startswith("scipy") else ""})
-        print(f"baseline {k:22s}: {B * steps / med / 1e6:8.3f} M sample-steps/s ({med:.3f} s)", flush=True)
-    best = out["jaxmech_2dev"][0]
-    print(f"   jaxmech (2 dev) / numpy RK4: {out['numpy_rk4'][0] / best:.1f}x,  / scipy loop: "
-          f"{out['scipy_solve_ivp_loop'][0] / best:.0f}x  (checked: |Δθ| numpy {err_np:.1e}, scipy {err_sc:.1e} rad)")
+    devices = jax.devices()
+    dtypes = (jnp.float64, jnp.float32) if args.float32 else (jnp.float64,)
+    reference_theta = {}
+    for B in ((256,) if args.quick else (1024, 16384)):
+        masses = spread_masses(mech, B)
+        fns = {}
+        for dtype in dtypes:
+            name = jnp.dtype(dtype).name
+            jaxmech_fn = batch_runner(mech, steps, dt, devices, dtype, nominal_controller=False)(B)
+            cf = baselines.jax_closed_form(devices, t_final, dt, dtype=dtype)
+            m_in = jnp.asarray(masses, dtype)
+            fns[f"jaxmech {name}"] = jaxmech_fn
+            fns[f"closed-form JAX {name}"] = lambda cf=cf, m_in=m_in: cf(m_in)
+        thetas = {k: np.asarray(fn(), np.float64) for k, fn in fns.items()}  # compiles, and the check
+        ref_theta = thetas["jaxmech float64"]
+        reference_theta[B] = ref_theta
+        for k, th in thetas.items():
+            err = float(np.abs(th - ref_theta).max())
+            limit = 1e-9 if "float64" in k else 1e-2
+            if err > limit:
+                raise RuntimeError(f"{k} disagrees with jaxmech float64 by {err:.2e} rad: not the same closed loop")
+            print(f"closed_form B={B:6d} {k:24s}: |Δθ(t_final)| vs jaxmech float64 {err:.1e} rad", flush=True)
+        times = interleaved(fns, 1 if B > 4096 else 3)
+        for k, (med, lo, hi) in times.items():
+            rows.append({"bench": "closed_form", "variant": k, "batch": B, "steps": steps, "dt": dt, "devices": len(devices),
+                         "median_s": med, "min_s": lo, "max_s": hi, "sample_steps_per_s": B * steps / med,
+                         "max_abs_theta_diff": float(np.abs(thetas[k] - ref_theta).max())})
+            print(f"closed_form B={B:6d} {k:24s}: {B * steps / med / 1e6:8.2f} M sample-steps/s", flush=True)
+        ratio = times["closed-form JAX float64"][0] / times["jaxmech float64"][0]
+        goals.check(f"jaxmech / closed-form JAX, slider-crank B={B}", ratio, 0.5)
+    B = 256 if args.quick else 1024
+    masses, th0 = spread_masses(mech, B), np.full(B, mech.geometry.q0[0])
+    target, lam, eps = mech.geometry.q_target[0], paper.GAINS.Lambda, paper.GAINS.eps
+    jaxmech_fn = batch_runner(mech, steps, dt, devices, nominal_controller=False)(B)
+    jax.block_until_ready(jaxmech_fn())
+    theta_np = baselines.numpy_rk4(th0, target, lam, eps, masses, t_final, dt)
+    err_np = float(np.abs(theta_np - reference_theta[B]).max())
+    n_sc = 4 if args.quick else 32
+    theta_sc = baselines.scipy_loop(th0[:n_sc], target, lam, eps, masses[:n_sc], t_final)
+    err_sc = float(np.abs(theta_sc - reference_theta[B][:n_sc]).max())
+    if err_np > 1e-9 or err_sc > 1e-5:
+        raise RuntimeError(f"numpy ({err_np:.1e} rad) or scipy ({err_sc:.1e} rad) baseline disagrees with jaxmech")
+    times = interleaved({"jaxmech float64": jaxmech_fn,
+                         "numpy RK4": lambda: baselines.numpy_rk4(th0, target, lam, eps, masses, t_final, dt),
+                         f"scipy solve_ivp loop ({n_sc} samples)":
+                             lambda: baselines.scipy_loop(th0[:n_sc], target, lam, eps, masses[:n_sc], t_final)}, 1)
+    scaled = {k: tuple(x * (B / n_sc if k.startswith("scipy") else 1.0) for x in v) for k, v in times.items()}
+    for k, (med, lo, hi) in scaled.items():
+        rows.append({"bench": "closed_form", "variant": k, "batch": B, "steps": steps, "dt": dt, "median_s": med,
+                     "min_s": lo, "max_s": hi, "sample_steps_per_s": B * steps / med,
+                     "note": f"timed on {n_sc} samples, scaled to {B}" if k.startswith("scipy") else ""})
+        print(f"closed_form B={B:6d} {k:24s}: {B * steps / med / 1e6:8.3f} M sample-steps/s "
+              f"(|Δθ| numpy {err_np:.0e}, scipy {err_sc:.0e} rad)", flush=True)
+    base = scaled["jaxmech float64"][0]
+    goals.check(f"jaxmech / numpy RK4, B={B}", scaled["numpy RK4"][0] / base, 15)
+    goals.check(f"jaxmech / scipy solve_ivp loop, B={B}",
+                next(v[0] for k, v in scaled.items() if k.startswith("scipy")) / base, 500)
 
 
-def gradient_cost(quick, rows):
-    """One gradient of a 3-gain loss (Λ, K, ε) over a batch, relative to one forward rollout."""
-    B, steps, dt = (8 if quick else 256), (100 if quick else 500), 1e-3
+def mechanisms(args, rows, goals):
+    """The three paper mechanisms side by side, B = 1,024 on 2 devices, the controller keeping the nominal model.
+
+    Each at the step its robustness runs use (``jaxmech.paper.ROBUST_DT``) with the default
+    integrator; the rate is per sample-step, so it measures the cost of one step of each model.
+    """
+    B, steps = (64 if args.quick else 1024), (50 if args.quick else 500)
+    fns = {}
+    for name in ("slider_crank", "quick_return", "toggle"):
+        mech = jm.mechanism(name)
+        fns[name] = batch_runner(mech, steps, paper.ROBUST_DT[name], jax.devices())(B)
+        jax.block_until_ready(fns[name]())
+    times = interleaved(fns, 3)
+    for name, (med, lo, hi) in times.items():
+        rows.append({"bench": "mechanisms", "mechanism": name, "batch": B, "steps": steps, "dt": paper.ROBUST_DT[name],
+                     "devices": 2, "median_s": med, "min_s": lo, "max_s": hi, "sample_steps_per_s": B * steps / med})
+        print(f"mechanisms {name:13s} B={B}: {B * steps / med / 1e6:8.3f} M sample-steps/s", flush=True)
+    for name in ("quick_return", "toggle"):
+        goals.check(f"{name} / slider-crank rate, B={B}", times["slider_crank"][0] / times[name][0], 0.5)
+
+
+def single(args, rows, goals):
+    """One interactive run: ``jm.simulate(slider_crank, paper gains, set-point, t_final=2, dt=1e-3)``, every step saved.
+
+    Timed as a user calls it (input checks included) and as the compiled rollout alone, beside
+    the closed-form JAX baseline at B = 1 on one device.
+    """
     mech = jm.mechanism("slider_crank")
-    masses = jnp.linspace(0.8, 1.2, B) * mech.params["m2"]
-    ref = jm.setpoint(5.76, 15.0)
+    ref, t_final, dt = paper.reference(mech), 2.0, 1e-3
+    call = lambda: jm.simulate(mech, paper.GAINS, ref, t_final=t_final, dt=dt).q  # noqa: E731
+    rollout = jax.jit(lambda m: jm.simulate(m, paper.GAINS, ref, jnp.asarray(mech.geometry.q0), jnp.zeros(1), t_final,
+                                            dt).q)
+    cf = baselines.jax_closed_form(jax.devices()[:1], t_final, dt)
+    m2 = jnp.asarray([mech.params["m2"]])
+    fns = {"simulate() call": call, "compiled rollout": lambda: rollout(mech), "closed-form JAX, B=1": lambda: cf(m2)}
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    times = interleaved(fns, 3 if args.quick else 7)
+    steps = round(t_final / dt)
+    for k, (med, lo, hi) in times.items():
+        rows.append({"bench": "single", "variant": k, "steps": steps, "median_s": med, "min_s": lo, "max_s": hi,
+                     "us_per_step": 1e6 * med / steps})
+        print(f"single {k:22s}: {1e3 * med:.2f} ms = {1e6 * med / steps:.2f} µs/step", flush=True)
+    goals.check("single slider-crank run (2 s at 1 ms), simulate() call", 1e3 * times["simulate() call"][0], 18 / 5,
+                at_most=True, unit=" ms")
+
+
+def opcount(args, rows, goals):
+    """Scalar operations per right-hand side, counted in the compiled program (``benchmarks/opcount.py``)."""
+    import opcount as oc
+
+    for name in ("slider_crank", "quick_return", "toggle"):
+        counts = oc.count_rhs(name)
+        rows.append({"bench": "opcount", "mechanism": name, **counts})
+        print(f"opcount {name:13s}: {counts['total']} operations per right-hand side "
+              f"({counts['arithmetic']} arithmetic, {counts['transcendental']} transcendental, {counts['logic']} logic)",
+              flush=True)
+        if name == "slider_crank":
+            goals.check("scalar operations per slider-crank right-hand side", counts["total"], 150, at_most=True, unit="")
+
+
+def stiff(args, rows, goals):
+    """The toggle and the quick-return (paper gains, 2 s) at dt = 1 ms with each integrator, against RK4 at 0.1 ms.
+
+    Reports the largest |θ(t) − θ_ref(t)| over the 1 ms grid and the run's status (an unstable step
+    is flagged, not timed as good); the error goal is met by the best integrator that runs ok.
+    """
+    t_final = 0.5 if args.quick else 2.0
+    for name in ("toggle", "quick_return"):
+        mech = jm.mechanism(name)
+        ref = paper.reference(mech)
+        truth = jm.simulate(mech, paper.GAINS, ref, t_final=t_final, dt=1e-4, save_every=10, integrator="rk4")
+        best = np.inf
+        for integrator in jm.integrators.INTEGRATORS:
+            tr = jm.simulate(mech, paper.GAINS, ref, t_final=t_final, dt=1e-3, integrator=integrator)
+            err = float(np.abs(np.asarray(tr.q) - np.asarray(truth.q)).max())
+            status = tr.status_message()
+            if status == "ok":
+                best = min(best, err)
+            rows.append({"bench": "stiff", "mechanism": name, "integrator": integrator, "dt": 1e-3, "t_final": t_final,
+                         "max_abs_theta_err_vs_rk4_0.1ms": err, "status": status})
+            print(f"stiff {name:13s} {integrator:20s} dt=1 ms: |Δθ| {err:.2e} rad vs RK4 at 0.1 ms ({status})", flush=True)
+        goals.check(f"{name} at dt = 1 ms against RK4 at 0.1 ms (best integrator that runs ok)", best, 1e-6,
+                    at_most=True, unit=" rad")
+
+
+def gradient(args, rows, goals):
+    """One gradient of a 3-gain loss (Λ, K, ε) over a batch of plants, relative to one forward rollout."""
+    B, steps, dt = (8 if args.quick else 256), (100 if args.quick else 500), 1e-3
+    mech = jm.mechanism("slider_crank")
+    masses = jnp.asarray(spread_masses(mech, B))
+    ref = paper.reference(mech)
+    target = mech.geometry.q_target[0]
 
     def loss(x, checkpoint=False):
         gains = jm.Gains(Lambda=x[0], K=x[1], eps=x[2])
 
         def one(m2):
-            tr = jm.simulate(mech.with_params(m2=m2), gains, ref, [4.712], [0.0], steps * dt, dt, save_every=10,
+            tr = jm.simulate(mech.with_params(m2=m2), gains, ref, mech.geometry.q0, [0.0], steps * dt, dt, save_every=10,
                              controller=mech, checkpoint=checkpoint)
-            e = tr.q[:, 0] - 5.76
-            return jnp.mean(tr.t * e**2) + 1e-3 * jnp.mean((tr.lam - tr.lam_d) ** 2)
+            return jnp.mean(tr.t * (tr.q[:, 0] - target) ** 2) + 1e-3 * jnp.mean((tr.lam - tr.lam_d) ** 2)
+
+        return jnp.mean(jax.vmap(one)(masses))
+
+    x = jnp.array([paper.GAINS.Lambda, paper.GAINS.K, paper.GAINS.eps])
+    variants = {"forward": jax.jit(loss), "forward mode (jacfwd)": jax.jit(jax.jacfwd(loss)),
+                "reverse mode": jax.jit(jax.grad(loss)),
+                "reverse mode, checkpointed": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))}
+    compile_s, values = {}, {}
+    for k, f in variants.items():
+        t0 = time.perf_counter()
+        values[k] = np.asarray(f(x))
+        compile_s[k] = time.perf_counter() - t0
+    g_ref = values["forward mode (jacfwd)"]
+    times = interleaved({k: (lambda f=f: f(x)) for k, f in variants.items()}, 3)
+    base = times["forward"][0]
+    for k, (med, lo, hi) in times.items():
+        agree = 0.0 if k == "forward" else float(np.abs(values[k] - g_ref).max() / np.abs(g_ref).max())
+        rows.append({"bench": "gradient", "variant": k, "batch": B, "steps": steps, "median_s": med, "min_s": lo,
+                     "max_s": hi, "relative_to_forward": med / base, "first_call_s": compile_s[k],
+                     "rel_diff_vs_jacfwd": agree})
+        print(f"gradient {k:28s}: {med:.3f} s = {med / base:.2f}x forward (first call {compile_s[k]:.1f} s, "
+              f"rel. diff vs jacfwd {agree:.1e})", flush=True)
+    goals.check(f"forward-mode gradient / forward, B={B}, {steps} steps", times["forward mode (jacfwd)"][0] / base, 3,
+                at_most=True)
+    goals.check(f"reverse-mode checkpointed gradient / forward, B={B}, {steps} steps",
+                times["reverse mode, checkpointed"][0] / base, 4, at_most=True)
+
+
+def memory(args, rows, goals):
+    """XLA's buffer plan (temporaries) for one gradient of a 3-gain loss over a 10,000-step horizon, B = 64."""
+    steps, B, dt = (1000 if args.quick else 10_000), 64, 1e-3
+    mech = jm.mechanism("slider_crank")
+    masses = jnp.asarray(spread_masses(mech, B))
+    target = mech.geometry.q_target[0]
+
+    def loss(x, checkpoint=False):
+        def one(m2):
+            tr = jm.simulate(mech.with_params(m2=m2), jm.Gains(Lambda=x[0], K=x[1], eps=x[2]), paper.reference(mech),
+                             mech.geometry.q0, [0.0], steps * dt, dt, save_every=10, controller=mech,
+                             checkpoint=checkpoint)
+            return jnp.mean(tr.t * (tr.q[:, 0] - target) ** 2)
 
         return jnp.mean(jax.vmap(one)(masses))
 
     x = jnp.array([5.0, 20.0, 0.05])
-    variants = {"forward": jax.jit(loss), "forward_mode_jacfwd": jax.jit(jax.jacfwd(loss))}
-    if not quick:  # compiling reverse mode through the unrolled scalar code takes ~20 s each
-        variants.update({"reverse_mode": jax.jit(jax.grad(loss)),
-                         "reverse_checkpointed": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))})
-    g_ref = None
-    base = None
-    for k, f in variants.items():
-        first, med, lo, hi = timed(lambda: f(x), 3)
-        if k != "forward":
-            g = np.asarray(f(x))
-            g_ref = g if g_ref is None else g_ref
-            agree = float(np.abs(g - g_ref).max() / max(np.abs(g_ref).max(), 1e-300))
-        else:
-            base, agree = med, 0.0
-        rows.append({"bench": "gradient", "variant": k, "batch": B, "steps": steps, "median_s": med, "min_s": lo,
-                     "max_s": hi, "relative_to_forward": med / base, "compile_s": first - med, "rel_diff_vs_jacfwd": agree})
-        print(f"gradient {k:22s}: {med:.3f} s = {med / base:.2f}x forward (compile {first - med:.1f} s)", flush=True)
+    for label, f in {"forward": loss, "forward mode (jacfwd)": jax.jacfwd(loss), "reverse mode": jax.grad(loss),
+                     "reverse mode, checkpointed": jax.grad(lambda x: loss(x, checkpoint=True))}.items():
+        mem = jax.jit(f).lower(x).compile().memory_analysis()
+        temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
+        rows.append({"bench": "memory", "variant": label, "steps": steps, "batch": B, "temp_bytes": temp})
+        print(f"memory {label:28s}: {('n/a' if temp is None else f'{temp / 2**20:.1f} MiB')} of temporaries "
+              f"({steps} steps, B={B})", flush=True)
 
 
-def montecarlo_overhead(quick, rows):
-    """monte_carlo (chunks, statistics) against one plain vmap of simulate on the same batch, 1 and 2 devices."""
-    n = 128 if quick else 10_000
-    t_final, dt = 2.0, 1e-3
-    mech = jm.mechanism("slider_crank")
-    spread = jm.Spread(relative={"m2": 0.2, "mB": 0.2})
-    ref = jm.setpoint(5.76, 15.0)
-    draws = jm.montecarlo.draw_samples(mech, spread, 0, np.arange(n))
+def _python(code: str, timeout=3600) -> str:
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+    if p.returncode:
+        raise RuntimeError(p.stderr[-2000:])
+    return p.stdout.strip().splitlines()[-1]
 
-    def one(p):  # the same trajectory and metrics as monte_carlo computes, without its chunks, checks and statistics
-        return jm.metrics.compute(jm.simulate(mech.with_params(**p), GAINS, ref, [4.712], [0.0], t_final, dt,
-                                              save_every=5, controller=mech))
 
-    plain_fn = jax.jit(jax.vmap(one))
-
-    def plain():
-        return plain_fn(draws["params"])
-
-    results = {}
-    chunk = min(n, 2048)  # the same chunk shape in the warm-up and the timed run (one compilation)
+def montecarlo(args, rows, goals):
+    """``monte_carlo`` (chunks, checks, statistics) on 1 and 2 devices, in fresh processes, after a warm-up study."""
+    n = 256 if args.quick else 10_000
     for nd in (1, 2):
-        env = dict(os.environ)
         code = (f"import jax, time, json; jax.config.update('jax_enable_x64', True); "
-                f"jax.config.update('jax_num_cpu_devices', {nd}); import jaxmech as jm;"
-                f"m=jm.mechanism('slider_crank'); g=jm.Gains(Lambda=5.0,K=20.0,eps=0.05);"
-                f"sp=jm.Spread(relative={{'m2':0.2,'mB':0.2}}); r=jm.setpoint(5.76,15.0);"
-                f"jm.monte_carlo(m,g,r,sp,{n},seed=1,t_final={t_final},dt={dt},chunk_size={chunk});"
-                f"t0=time.perf_counter(); jm.monte_carlo(m,g,r,sp,{n},seed=0,t_final={t_final},dt={dt},chunk_size={chunk}); "
+                f"jax.config.update('jax_num_cpu_devices', {nd}); import jaxmech as jm; from jaxmech import paper;"
+                f"m=jm.mechanism('slider_crank'); sp=paper.robustness_spread(m); r=paper.reference(m);"
+                f"kw=dict(t_final=2.0, dt=paper.ROBUST_DT['slider_crank'], chunk_size=min({n}, 2048));"
+                f"jm.monte_carlo(m,paper.GAINS,r,sp,{n},seed=1,**kw);"
+                f"t0=time.perf_counter(); jm.monte_carlo(m,paper.GAINS,r,sp,{n},seed=0,**kw); "
                 f"print(json.dumps(time.perf_counter()-t0))")
-        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=3600)
-        if p.returncode:
-            raise RuntimeError(p.stderr[-2000:])
-        results[f"monte_carlo_{nd}dev"] = float(p.stdout.strip().splitlines()[-1])
-    with jax.default_device(jax.devices()[0]):
-        _, med, lo, hi = timed(plain, 1)
-    results["plain_vmap_1dev"] = med
-    for k, v in results.items():
-        rows.append({"bench": "montecarlo", "variant": k, "samples": n, "steps": round(t_final / dt), "seconds": v,
-                     "sample_steps_per_s": n * round(t_final / dt) / v})
-        print(f"montecarlo {k:18s}: {v:.2f} s, {n * round(t_final / dt) / v / 1e6:.3f} M sample-steps/s", flush=True)
-    print(f"   machinery overhead (1 dev): {100 * (results['monte_carlo_1dev'] / results['plain_vmap_1dev'] - 1):+.1f} %, "
-          f"2 devices / 1 device: {results['monte_carlo_1dev'] / results['monte_carlo_2dev']:.2f}x")
+        seconds = float(_python(code))
+        steps = round(2.0 / paper.ROBUST_DT["slider_crank"])
+        rows.append({"bench": "montecarlo", "devices": nd, "samples": n, "steps": steps, "seconds": seconds,
+                     "sample_steps_per_s": n * steps / seconds})
+        print(f"montecarlo {nd} device(s), n={n}: {seconds:.2f} s (compiled), "
+              f"{n * steps / seconds / 1e6:.2f} M sample-steps/s", flush=True)
 
 
-def compile_times(quick, rows):
-    """Cold compile of one simulate configuration, and with the persistent cache warm (fresh processes)."""
+def compile_times(args, rows, goals):
+    """Compile of one simulate configuration in a fresh process: cold, then with the persistent cache warm."""
     cache = tempfile.mkdtemp(prefix="jaxmech-bench-cache-")
     code = ("import time, jax; jax.config.update('jax_enable_x64', True);"
             f"jax.config.update('jax_compilation_cache_dir', {cache!r});"
             "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0);"
-            "import jaxmech as jm; m=jm.mechanism('slider_crank');"
-            "t0=time.perf_counter(); jm.simulate(m, jm.Gains(), jm.setpoint(5.76, 15.0), [4.712], [0.0], 2.0, 1e-3).q.block_until_ready();"
-            "t1=time.perf_counter(); jm.simulate(m, jm.Gains(), jm.setpoint(5.7, 15.0), [4.712], [0.0], 2.0, 1e-3).q.block_until_ready();"
+            "import jaxmech as jm; from jaxmech import paper; m=jm.mechanism('slider_crank');"
+            "t0=time.perf_counter(); jm.simulate(m, paper.GAINS, paper.reference(m), t_final=2.0, dt=1e-3).q.block_until_ready();"
+            "t1=time.perf_counter(); jm.simulate(m, paper.GAINS, jm.setpoint(5.7, 15.0), t_final=2.0, dt=1e-3).q.block_until_ready();"
             "print(t1-t0, time.perf_counter()-t1)")
-    for label in ("cold", "cache_warm"):
-        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-        first, second = (float(x) for x in p.stdout.split())
+    for label in ("cold", "cache warm"):
+        first, second = (float(x) for x in _python(code, 600).split())
         rows.append({"bench": "compile", "variant": label, "first_call_s": first, "run_s": second,
                      "compile_s": first - second})
         print(f"compile {label:10s}: first call {first:.2f} s, of which compile ~{first - second:.2f} s", flush=True)
+    goals.check("compile of one configuration, persistent cache warm", rows[-1]["compile_s"], 1.0, at_most=True, unit=" s")
 
 
-def horizon_scaling(quick, rows):
+def horizon(args, rows, goals):
+    """B = 1 against the horizon: the fixed cost of a call against the per-step cost."""
     mech = jm.mechanism("slider_crank")
-    horizons = (1000,) if quick else (1000, 10_000, 100_000)
-    for steps in horizons:
+    for steps in ((1000,) if args.quick else (1000, 10_000, 100_000)):
         make = batch_runner(mech, steps, 1e-3, jax.devices()[:1])
-        first, med, lo, hi = timed(make(1), 3 if steps <= 10_000 else 1)
+        _, med, lo, hi = timed(make(1), 3 if steps <= 10_000 else 1)
         rows.append({"bench": "horizon", "steps": steps, "batch": 1, "median_s": med, "min_s": lo, "max_s": hi,
                      "us_per_step": 1e6 * med / steps})
-        print(f"horizon {steps:7d} steps, B=1: {med:.3f} s = {1e6 * med / steps:.1f} µs/step", flush=True)
+        print(f"horizon {steps:7d} steps, B=1: {med:.3f} s = {1e6 * med / steps:.2f} µs/step", flush=True)
 
 
-def fusion_profile(quick, rows):
-    """The profile behind the fused right-hand side: kernels per RK4 stage and throughput, array code against fused."""
-    B, steps = (64, 100) if quick else (1024, 500)
-    for name in ("slider_crank",) if quick else ("slider_crank", "quick_return", "toggle"):
-        mech = jm.mechanism(name)
-        runners = {fuse: batch_runner(mech, steps, DT[name], jax.devices()[:2], nominal_controller=False, fuse=fuse)(B)
-                   for fuse in (False, True)}
-        results = {}
-        for fuse, fn in runners.items():
-            jax.block_until_ready(fn())
-        for _ in range(3):  # interleaved, so that both see the same machine
-            for fuse, fn in runners.items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn())
-                results.setdefault(fuse, []).append(time.perf_counter() - t0)
-        one = lambda x, fuse: jm.simulate(mech, GAINS, jm.setpoint(mech.geometry.q_target, 15.0), x,  # noqa: E731
-                                          jnp.zeros(1), 10 * DT[name], DT[name], save_every=10, fuse=fuse).q[-1]
-        for fuse in (False, True):
-            hlo = jax.jit(jax.vmap(lambda x: one(x, fuse))).lower(jnp.ones((B, 1)) * 4.7).compile().as_text()
-            med = float(np.median(results[fuse]))
-            kernels = hlo.count(" fusion(") + hlo.count(" dot(")
-            rows.append({"bench": "fusion", "mechanism": name, "fused": fuse, "batch": B, "steps": steps, "devices": 2,
-                         "median_s": med, "min_s": min(results[fuse]), "max_s": max(results[fuse]),
-                         "sample_steps_per_s": B * steps / med, "kernels_in_program": kernels,
-                         "sine_calls": hlo.count(" sine(") + hlo.count(" cosine(")})
-            print(f"fusion {name:13s} fused={fuse!s:5s}: {B * steps / med / 1e6:7.3f} M sample-steps/s, "
-                  f"{kernels} kernels, {rows[-1]['sine_calls']} scalar sin/cos calls in the program", flush=True)
-        print(f"   fused / array code: {np.median(results[False]) / np.median(results[True]):.2f}x", flush=True)
-
-
-def gradient_memory(quick, rows):
-    """XLA's buffer plan (temporaries) for one gradient of a 3-gain loss over a 10,000-step horizon, B = 64."""
-    if quick:
-        print("memory: skipped in --quick")
-        return
-    steps, B, dt = 10_000, 64, 1e-3
-    mech = jm.mechanism("slider_crank")
-    masses = jnp.linspace(0.8, 1.2, B) * mech.params["m2"]
-
-    def loss(x, checkpoint=False):
-        def one(m2):
-            tr = jm.simulate(mech.with_params(m2=m2), jm.Gains(Lambda=x[0], K=x[1], eps=x[2]), jm.setpoint(5.76, 15.0),
-                             [4.712], [0.0], steps * dt, dt, save_every=10, controller=mech,
-                             checkpoint=checkpoint)
-            return jnp.mean(tr.t * (tr.q[:, 0] - 5.76) ** 2)
-
-        return jnp.mean(jax.vmap(one)(masses))
-
-    x = jnp.array([5.0, 20.0, 0.05])
-    for label, f in {"forward": loss, "forward_mode_jacfwd": jax.jacfwd(loss), "reverse_mode": jax.grad(loss),
-                     "reverse_checkpointed": jax.grad(lambda x: loss(x, checkpoint=True))}.items():
-        mem = jax.jit(f).lower(x).compile().memory_analysis()
-        temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
-        rows.append({"bench": "memory", "variant": label, "steps": steps, "batch": B, "temp_bytes": temp})
-        print(f"memory {label:22s}: {('n/a' if temp is None else f'{temp / 2**20:.1f} MiB')} of temporaries "
-              f"({steps} steps, B={B})", flush=True)
-
-
-def end_to_end(quick, rows):
-    """Whole CLI commands in fresh processes (compilation included, persistent cache off)."""
-    if quick:
+def end_to_end(args, rows, goals):
+    """Whole CLI commands in fresh processes, compilation included, the persistent cache empty."""
+    if args.quick:
         print("end_to_end: skipped in --quick")
         return
-    commands = {"reproduce (defaults)": ["reproduce"], "montecarlo 10,000 samples": ["montecarlo", "slider_crank", "--n",
-                                                                                 "10000", "--friction", "0:0.5",
-                                                                                 "--spread", "m2=0.2,mB=0.2"],
-                "tune 100 steps": ["tune", "slider_crank", "--steps", "100"]}
-    for label, cmd in commands.items():
+    commands = {"reproduce": (["reproduce"], 60.0),
+                "montecarlo": (["montecarlo", "slider_crank", "--n", "10000"], 10.0),
+                "tune": (["tune", "slider_crank", "--steps", "100"], None)}
+    for label, (cmd, target) in commands.items():
         with tempfile.TemporaryDirectory() as tmp:
             env = {**os.environ, "JAXMECH_CACHE_DIR": os.path.join(tmp, "cache")}
             t0 = time.perf_counter()
@@ -335,7 +423,14 @@ def end_to_end(quick, rows):
         if p.returncode:
             raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-1000:]}")
         rows.append({"bench": "end_to_end", "variant": label, "command": "jaxmech " + " ".join(cmd), "seconds": seconds})
-        print(f"end_to_end {label:28s}: {seconds:.1f} s", flush=True)
+        print(f"end_to_end jaxmech {' '.join(cmd):40s}: {seconds:.1f} s", flush=True)
+        if target is not None:
+            goals.check(f"`jaxmech {' '.join(cmd)}`, cold cache", seconds, target, at_most=True, unit=" s")
+
+
+BENCHES = {"closed_form": closed_form, "mechanisms": mechanisms, "single": single, "opcount": opcount, "stiff": stiff,
+           "gradient": gradient, "memory": memory, "montecarlo": montecarlo, "compile": compile_times,
+           "horizon": horizon, "end_to_end": end_to_end}
 
 
 def environment():
@@ -345,68 +440,77 @@ def environment():
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     except OSError:
         pass
-    return {"python": platform.python_version(), "jax": jax.__version__, "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else jax.__version__,
-            "numpy": np.__version__, "scipy": scipy.__version__, "cpu": cpu, "cores": os.cpu_count(),
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = None
+    return {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__,
+            "scipy": scipy.__version__, "cpu": cpu, "cores": os.cpu_count(), "load_1min_at_end": load,
             "devices": [str(d) for d in jax.devices()]}
 
 
-def markdown(rows, env, quick):
-    lines = [f"# jaxmech benchmarks ({'quick' if quick else 'full'}, {datetime.date.today()})", "",
-             f"{env['cpu']}, {env['cores']} cores; python {env['python']}, jax {env['jax']}, numpy {env['numpy']}, "
-             f"scipy {env['scipy']}. Median of repeats after compilation (min–max in the JSON).", "",
-             "| benchmark | configuration | median | throughput / ratio |", "|---|---|---|---|"]
-    for r in rows:
-        b = r["bench"]
-        if b == "forward":
-            cfg = f"{r['mechanism']} {r['dtype']} {r['devices']} dev B={r['batch']}"
-            lines.append(f"| forward | {cfg} | {r['median_s']:.4f} s | {r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
-        elif b == "baseline":
-            lines.append(f"| baseline | {r['method']} B={r['batch']} ({r['steps']} steps) | {r['median_s']:.3f} s | "
-                         f"{r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
-        elif b == "gradient":
-            lines.append(f"| gradient | {r['variant']} B={r['batch']} ({r['steps']} steps) | {r['median_s']:.3f} s | "
-                         f"{r['relative_to_forward']:.2f}× forward |")
-        elif b == "montecarlo":
-            lines.append(f"| montecarlo | {r['variant']} n={r['samples']} | {r['seconds']:.2f} s | "
-                         f"{r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s |")
-        elif b == "compile":
-            lines.append(f"| compile | {r['variant']} | {r['first_call_s']:.2f} s first call | compile ≈ {r['compile_s']:.2f} s |")
-        elif b == "fusion":
-            lines.append(f"| fusion | {r['mechanism']} {'fused' if r['fused'] else 'array code'} B={r['batch']} 2 dev | "
-                         f"{r['median_s']:.3f} s | {r['sample_steps_per_s'] / 1e6:.3f} M sample-steps/s, "
-                         f"{r['kernels_in_program']} kernels, {r['sine_calls']} scalar sin/cos |")
-        elif b == "memory":
-            temp = "n/a" if r["temp_bytes"] is None else f"{r['temp_bytes'] / 2**20:.1f} MiB"
-            lines.append(f"| memory | {r['variant']} {r['steps']} steps B={r['batch']} | {temp} | XLA temporaries |")
-        elif b == "end_to_end":
-            lines.append(f"| end to end | `{r['command']}` | {r['seconds']:.1f} s | whole command, cold cache |")
-        elif b == "horizon":
-            lines.append(f"| horizon | {r['steps']} steps B=1 | {r['median_s']:.3f} s | {r['us_per_step']:.1f} µs/step |")
+def _describe(r) -> tuple[str, str, str]:
+    """(configuration, median, throughput or ratio) of one result row, for the markdown table."""
+    b = r["bench"]
+    if b in ("closed_form", "mechanisms"):
+        cfg = r.get("variant") or f"{r['mechanism']} dt={r['dt']:g}"
+        return f"{cfg}, B={r['batch']}", f"{r['median_s']:.4f} s", f"{r['sample_steps_per_s'] / 1e6:.2f} M sample-steps/s"
+    if b in ("single", "horizon"):
+        return r.get("variant", f"{r['steps']} steps, B=1"), f"{r['median_s'] * 1e3:.2f} ms", f"{r['us_per_step']:.2f} µs/step"
+    if b == "opcount":
+        return r["mechanism"], "", f"{r['total']} operations per right-hand side"
+    if b == "stiff":
+        return f"{r['mechanism']} {r['integrator']} at 1 ms", "", f"{r['max_abs_theta_err_vs_rk4_0.1ms']:.1e} rad ({r['status']})"
+    if b == "gradient":
+        return f"{r['variant']}, B={r['batch']}, {r['steps']} steps", f"{r['median_s']:.3f} s", f"{r['relative_to_forward']:.2f}× forward"
+    if b == "memory":
+        temp = "n/a" if r["temp_bytes"] is None else f"{r['temp_bytes'] / 2**20:.1f} MiB"
+        return f"{r['variant']}, {r['steps']} steps, B={r['batch']}", "", f"{temp} of temporaries"
+    if b == "montecarlo":
+        return f"{r['devices']} device(s), n={r['samples']}", f"{r['seconds']:.2f} s", f"{r['sample_steps_per_s'] / 1e6:.2f} M sample-steps/s"
+    if b == "compile":
+        return r["variant"], f"{r['first_call_s']:.2f} s first call", f"compile ≈ {r['compile_s']:.2f} s"
+    if b == "end_to_end":
+        return f"`{r['command']}`", f"{r['seconds']:.1f} s", "whole command, cold cache"
+    return "", "", ""
+
+
+def markdown(rows, goals, env, args):
+    lines = [f"# jaxmech benchmarks ({'quick' if args.quick else 'full'}, {datetime.date.today()})", "",
+             f"{env['cpu']}, {env['cores']} cores, load {env['load_1min_at_end']}; python {env['python']}, "
+             f"jax {env['jax']}, numpy {env['numpy']}, scipy {env['scipy']}. float64 unless marked; medians after "
+             "compilation (min–max in the JSON); rows compared with each other were timed interleaved.", "",
+             "| section | configuration | median | result |", "|---|---|---|---|"]
+    lines += [f"| {r['bench']} | " + " | ".join(_describe(r)) + " |" for r in rows]
+    lines += ["", "| goal | measured | target | |", "|---|---:|---:|---|"]
+    lines += [f"| {g['goal']} | {g['value']:.4g}{g['unit']} | {'≤' if g['at_most'] else '≥'} {g['target']:g}{g['unit']} | "
+              f"{'met' if g['met'] else '**missed**'} |" for g in goals.rows]
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="small sizes (under two minutes); for smoke tests")
+    ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes); for smoke tests")
+    ap.add_argument("--float32", action="store_true", help="also time the closed-form comparison in float32")
     ap.add_argument("--out", default=str(HERE / "results"), help="results folder (default benchmarks/results)")
-    ap.add_argument("--only", default=None, help="comma-separated subset: forward,baseline,fusion,gradient,memory,"
-                                                  "montecarlo,compile,horizon,end_to_end")
+    ap.add_argument("--only", default=None, help="comma-separated subset of: " + ",".join(BENCHES))
     args = ap.parse_args(argv)
-    benches = {"forward": forward_throughput, "baseline": baseline_comparison, "fusion": fusion_profile,
-               "gradient": gradient_cost, "memory": gradient_memory, "montecarlo": montecarlo_overhead,
-               "compile": compile_times, "horizon": horizon_scaling, "end_to_end": end_to_end}
-    chosen = args.only.split(",") if args.only else list(benches)
-    rows = []
+    chosen = args.only.split(",") if args.only else list(BENCHES)
+    unknown = [k for k in chosen if k not in BENCHES]
+    if unknown:
+        ap.error(f"unknown section {unknown[0]!r}; choose from {', '.join(BENCHES)}")
+    rows, goals = [], Goals()
     t0 = time.perf_counter()
     for k in chosen:
-        benches[k](args.quick, rows)
+        BENCHES[k](args, rows, goals)
     env = environment()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stamp = datetime.datetime.now().strftime("%Y-%m-%dT%H%M%S")
-    record = {"quick": args.quick, "environment": env, "rows": rows, "seconds": time.perf_counter() - t0}
+    record = {"quick": args.quick, "sections": chosen, "environment": env, "rows": rows, "goals": goals.rows,
+              "seconds": time.perf_counter() - t0}
     (out / f"{stamp}.json").write_text(json.dumps(record, indent=2))
-    md = markdown(rows, env, args.quick)
+    md = markdown(rows, goals, env, args)
     (out / "latest.md").write_text(md)
     print()
     print(md)
