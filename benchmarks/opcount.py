@@ -93,6 +93,20 @@ def rhs_operations(mech, derivation: str = "lean", batch: int = 1024, native: bo
     return count_hlo(rhs_hlo(mech, derivation, batch, native, **kwargs), batch)
 
 
+def count_rhs(name: str, derivation: str = "lean") -> dict:
+    """Per-sample operations of one right-hand side of the mechanism ``name``, as ``simulate`` runs it.
+
+    ``arithmetic``, ``transcendental``, ``logic``, ``divide``, ``sqrt``, ``total``: the program that runs
+    (trigonometry as polynomials); ``model_total``: the same model with XLA's own sin/cos/asin/atan2 (one
+    operation each), i.e. the model's own arithmetic.
+    """
+    import jaxmech as jm
+
+    mech = jm.mechanism(name)
+    counts = rhs_operations(mech, derivation)["per_sample"]
+    return {**counts, "model_total": rhs_operations(mech, derivation, native=True)["per_sample"]["total"]}
+
+
 def table(names=("slider_crank", "quick_return", "toggle", "four_bar"), derivations=("array", "lean"),
           variants=(False, True)) -> list[dict]:
     """One row per mechanism, derivation and trigonometry variant: per-sample operations of a right-hand side."""
