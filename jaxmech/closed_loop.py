@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _linalg
-from .control import Gains, as_matrix, control, sliding_surface, switch
+from .control import REGRESSORS, Gains, as_matrix, control, sliding_surface, switch
 from .dynamics import _rows, applied_force, friction_loop, solve_loads
 from .kinematics import ManifoldKinematics, manifold_kinematics, slider_positions
 from .lean import Force, PlantResponse, body_sums, force, quadratic
@@ -153,7 +153,7 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
     elif system.regressor == "desired":
         v, a = qd_d, qdd_d
     else:
-        raise ValueError(unknown_name("regressor", system.regressor, ("reference", "desired")))
+        raise ValueError(unknown_name("regressor", system.regressor, REGRESSORS))
     inv_alpha = 1.0 / gains.alpha
     Y1 = (sums_c.ML @ a + quadratic(sums_c.MH, qd, v) + sums_c.NG) * inv_alpha  # (n,): Y1 α = M L a + N1 v + N_G
     if shared:  # the plant's own L: Lᵀ Y1 from the reduced sums
