@@ -195,3 +195,26 @@ def test_simulate_runs_the_lean_loop_and_shares_kinematics_only_when_safe():
     assert "l" in kinematic and not kinematic & set(plant.geometry.masses)
     assert same_kinematics(plant, plant.with_params(**{k: 2.0 for k in plant.geometry.masses}))
     assert not same_kinematics(plant, plant.with_params(l=1.01 * plant.params["l"]))
+
+
+def test_gradients_through_simulate_match_central_differences():
+    """jax.grad (with and without checkpointing) and jacfwd of a loss of a lean rollout w.r.t. gains and plant
+    parameters (a length and a mass, the controller keeping the nominal model: shared kinematics for the mass)."""
+    nominal = jm.mechanism("slider_crank")
+    ref = _reference(nominal.geometry)
+    loads = jm.Loads(slider_force=2.0, coulomb=0.3, viscous=0.5, smoothing=0.05)
+
+    def loss(x, checkpoint=False):
+        lam, eps, l, m2 = x
+        plant = nominal.with_params(l=l, m2=m2)
+        traj = jm.simulate(plant, jm.Gains(Lambda=lam, K=20.0, eps=eps), ref, t_final=0.2, dt=1e-3, controller=nominal,
+                           loads=loads, save_every=10, checkpoint=checkpoint)
+        return jnp.sum((traj.q[:, 0] - traj.q_d[:, 0]) ** 2) + 1e-3 * jnp.sum(traj.lam ** 2)
+
+    x = jnp.asarray([5.0, 0.5, nominal.params["l"], nominal.params["m2"]])
+    f = jax.jit(loss)
+    fd = np.array([(f(x.at[i].add(h)) - f(x.at[i].add(-h))) / (2 * h)
+                   for i, h in enumerate(1e-6 * np.abs(np.asarray(x)))])
+    assert np.all(np.abs(fd) > 1e-8)
+    for g in (jax.jit(jax.grad(loss))(x), jax.jit(jax.grad(lambda x: loss(x, True)))(x), jax.jit(jax.jacfwd(loss))(x)):
+        np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5, atol=1e-9)
