@@ -45,7 +45,7 @@ from .io import config_hash, ensure_writable_dir, write_json, write_npz
 from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
-from .simulate import check_horizon, save_stride, simulate, suggested_dt
+from .simulate import batch_compiler_options, check_horizon, save_stride, simulate, suggested_dt
 from .status import Status
 
 CANDIDATES = 32
@@ -217,7 +217,7 @@ def _chunk_function(geometry, formulation, nominal_items, t_final, dt, save_ever
     if mesh.devices.size > 1:
         batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 4 + (P("batch"),) * 4, out_specs=P("batch"),
                                 check_vma=False)
-    return jax.jit(batched)
+    return jax.jit(batched, compiler_options=batch_compiler_options())
 
 
 def monte_carlo(

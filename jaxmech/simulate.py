@@ -151,6 +151,18 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     return out, final[3], final[4]
 
 
+BATCH_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+"""XLA options for a batch of rollouts (``vmap``) compiled for the CPU: 512-bit vectors (AVX-512 where the CPU
+has it).  Measured (``benchmarks/lean_vs_array.py``, 2 host devices, loaded machine): 1.4–1.6× the
+throughput of the default at B = 1,024 and 16,384 for the slider-crank, quick-return and toggle; no
+clear effect at B = 1."""
+
+
+def batch_compiler_options() -> dict | None:
+    """:data:`BATCH_COMPILER_OPTIONS` when the default backend is the CPU, else ``None`` (for ``jax.jit``)."""
+    return dict(BATCH_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
+
+
 STABILITY_LIMIT = {"rk4": 2.78, "rk4_scan": 2.78, "heun": 2.0, "euler": 2.0, "semi_implicit_euler": 2.0}
 """``dt·rate`` beyond which each integrator is unstable on a decaying mode ``ẋ = −rate·x``."""
 
