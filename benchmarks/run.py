@@ -44,6 +44,8 @@ import baselines  # noqa: E402
 import jaxmech as jm  # noqa: E402
 from jaxmech import paper  # noqa: E402
 
+simulation = sys.modules["jaxmech.simulate"]  # the module (``jm.simulate`` is the function)
+
 HERE = Path(__file__).resolve().parent
 VARIED = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB"}
 """The mass each batch varies (±20 % across the batch)."""
@@ -112,7 +114,7 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller
         sharding = NamedSharding(mesh, P("b"))
     else:
         sharding = jax.sharding.SingleDeviceSharding(devices[0])
-    f = jax.jit(f)
+    f = jax.jit(f, compiler_options=simulation.batch_compiler_options())  # as monte_carlo compiles its batches
 
     def make(B):
         masses = jax.device_put(jnp.asarray(spread_masses(mech, B), dtype), sharding)
