@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg, _precision, integrators, stability
-from ._scalarize import scalarize
+from ._scalarize import materialised, scalarize
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
 from .integrators import INTEGRATORS
-from .kinematics import check_assembly, placement, velocity_map
+from .kinematics import check_assembly, placement, same_kinematics, velocity_map
 from .loads import Loads
 from .model import Mechanism, all_concrete, unknown_name
 from .reference import KINDS, Reference, setpoint
@@ -121,13 +121,19 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
     maybe_fused = scalarize if fuse else (lambda fn: fn)
-    # the right-hand side and the per-step check run 4 and 1 times a step: fused.  The observation
-    # runs once per saved sample and has many outputs; fused it compiles twice as long and runs
-    # slower (the toggle at B = 1: 111 against 45 µs a step with save_every = 1), so it stays as written.
+    # the right-hand side, the per-step check and the observation are fused (the lean closed loop's
+    # observation fused: slider-crank, B = 1,024, 3.7x the throughput with save_every = 1).  The check
+    # fused sees that only whether σ(q) is finite is needed: for asin/acos/atan2 a test of their arguments.
     rhs = maybe_fused(acceleration)
     placed = maybe_fused(placement)
-    linearized = maybe_fused(stability.linearization)  # the implicit steps and the step check
-    f = lambda t_, q_, qd_: rhs(system, t_, q_, qd_)  # noqa: E731
+    observed = maybe_fused(observe)
+    if fuse:  # each stage's q̈ computed once (XLA would copy the fused arithmetic into every reader)
+        def f(t_, q_, qd_):
+            return materialised(rhs(system, t_, q_, qd_))
+    else:
+        def f(t_, q_, qd_):
+            return rhs(system, t_, q_, qd_)
+    linearized = maybe_fused(stability.linearization)  # the implicit steps' Jacobian
     if integrator in integrators.IMPLICIT:  # they linearise f every step: from one fused program
         f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_))
     check_step = step_check and integrator not in integrators.IMPLICIT  # those are stable on every decaying mode
@@ -167,7 +173,7 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     def save_block(carry, index):
         t = carry[2] * dt
         q, qd = carry[0], carry[1]
-        obs = observe(system, t, q, qd)
+        obs = observed(system, t, q, qd)
         advance = lambda c: jax.lax.scan(step_fn, c, None, length=save_every)[0]  # noqa: E731
         carry = jax.lax.cond(index < n_save - 1, advance, lambda c: c, carry)
         return carry, dict(t=t, q=q, qd=qd, **obs._asdict())
@@ -179,6 +185,18 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     rate = failed.rate
     safe = stability.safe_dt(integrator, failed.Fq, failed.Fv, dt) if check_step else jnp.full((), jnp.inf, dtype)
     return out, status, t_status, jnp.where(unstable, rate, 0.0), jnp.where(unstable, safe, jnp.inf)
+
+
+BATCH_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+"""XLA options for a batch of rollouts (``vmap``) compiled for the CPU: 512-bit vectors (AVX-512 where the CPU
+has it).  Measured (``benchmarks/lean_vs_array.py``, 2 host devices, loaded machine): 1.4–1.6× the
+throughput of the default at B = 1,024 and 16,384 for the slider-crank, quick-return and toggle; no
+clear effect at B = 1."""
+
+
+def batch_compiler_options() -> dict | None:
+    """:data:`BATCH_COMPILER_OPTIONS` when the default backend is the CPU, else ``None`` (for ``jax.jit``)."""
+    return dict(BATCH_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
 
 
 STABILITY_LIMIT = stability.REAL_LIMIT
@@ -288,18 +306,20 @@ def simulate(
         save_every: keep every k-th step (decimation); :func:`save_stride` picks one.
         regressor: ``"reference"`` (Slotine–Li, default) or ``"desired"`` (Eq. 37).
         switching: ``"sat"`` (default), ``"tanh"`` or ``"sign"``.
-        integrator: a name in :data:`jaxmech.integrators.INTEGRATORS`: ``"rk4"`` (default), ``"euler"``,
-            ``"semi_implicit_euler"``, ``"heun"``, or a linearly implicit one for stiff loops (``"ros2"``,
-            ``"rodas3"``, ``"rodas4"``, ``"exprb22"``, ``"exprb32"``, ``"exprb43"``; ``docs/integrators.md``).
+        integrator: a name in :data:`jaxmech.integrators.INTEGRATORS`: ``"rk4"`` (default), ``"rk4_scan"``
+            (its stages in a ``lax.scan``: compiles faster, runs slower), ``"euler"``, ``"semi_implicit_euler"``,
+            ``"heun"``, or a linearly implicit one for stiff loops (``"ros2"``, ``"rodas3"``, ``"rodas4"``,
+            ``"exprb22"``, ``"exprb32"``, ``"exprb43"``; ``docs/integrators.md``).
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
-        fuse: evaluate the right-hand side unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`),
-            which XLA fuses and vectorises over a batch; ``False`` runs the array code as written.
-            Same values to round-off.
+        fuse: evaluate the closed loop (:mod:`jaxmech.closed_loop`: right-hand side, step check and
+            observation) unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`), which XLA fuses and
+            vectorises over a batch; ``False`` runs the same closed loop as array code.  Same values to
+            round-off.
         step_check: check the step's stability for the closed loop's fastest mode while the run goes
             (every :data:`jaxmech.stability.CHECK_EVERY` steps, the boundary layer included); a step
-            beyond it stops the run with status ``UNSTABLE_STEP``, its time, the mode's rate
-            (``status_rate``) and the largest stable step there (``safe_dt``).  ``False`` skips it.
+            beyond it gives status ``UNSTABLE_STEP``, its time, the mode's rate (``status_rate``) and
+            the largest stable step there (``safe_dt``).  ``False`` skips it.
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -331,7 +351,8 @@ def simulate(
                           loads=loads, regressor=regressor, switching=switching, t_final=t_final)
     n_steps = check_horizon(t_final, dt, save_every)
     dt = float(dt)
-    system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching)
+    shared = controller is not None and same_kinematics(plant, controller)  # a model differing only in masses
+    system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching, shared)
     out, status, t_status, status_rate, safe_dt = _rollout(
         system, q0, qd0, jnp.asarray(dt, dtype), integrator=integrator, n_save=n_steps // save_every + 1,
         save_every=save_every, checkpoint=checkpoint, fuse=fuse, step_check=step_check,

@@ -43,7 +43,7 @@ CHECK_EVERY = 10
 
 BISECTIONS = 60
 
-REAL_LIMIT = {"rk4": 2.785293563405282, "heun": 2.0, "euler": 2.0, "semi_implicit_euler": 2.0}
+REAL_LIMIT = {"rk4": 2.785293563405282, "rk4_scan": 2.785293563405282, "heun": 2.0, "euler": 2.0, "semi_implicit_euler": 2.0}
 """``dt·rate`` at which each explicit method stops damping a decaying real mode ``ẏ = −rate·y``
 (``|R(−x)| = 1``; symplectic Euler: its one-step matrix on ``q̈ = −rate·q̇``).  Implicit methods: ∞."""
 
@@ -51,6 +51,7 @@ _POLYNOMIALS = {  # R(z) = Σ c_j z^j of the explicit Runge–Kutta methods
     "euler": (1.0, 1.0),
     "heun": (1.0, 1.0, 0.5),
     "rk4": (1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0),
+    "rk4_scan": (1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0),
 }
 
 
