@@ -40,11 +40,13 @@ T_FINAL = 2.0
 SAVE_DT = 0.005
 """Sample interval of saved trajectories and metrics [s]."""
 
-DT = {"slider_crank": 1e-3, "quick_return": 1e-4, "toggle": 1e-4}
-"""RK4 step of the reproduced figures [s] (``docs/parameters.md``: converged to < 2e-3 rad)."""
+DT = {"slider_crank": 1e-3, "quick_return": 2e-6, "toggle": 1e-4}
+"""RK4 step of the reproduced figures [s], converged (``docs/parameters.md``: the error against a reference).
+The quick-return's boundary layer at ε = 0.05 has a mode of up to 1.35e6 1/s on its move: RK4 is stable
+there only below 2.06e-6 s (``jaxmech.stability``); at 1e-4 s it was 1.5e-3 rad off."""
 
-ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 2e-4, "toggle": 2e-4}
-"""RK4 step of the robustness and tuning runs [s] (the largest stable one on the move)."""
+ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 2e-6, "toggle": 2e-4}
+"""RK4 step of the robustness and tuning runs [s]: the largest the step check accepts on the drawn plants."""
 
 MASS_SPREAD = 0.2
 """Relative spread of every body mass in the robustness study (uniform, ±20 %)."""

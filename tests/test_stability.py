@@ -9,7 +9,7 @@ from jaxmech import integrators, stability
 
 GAINS = jm.Gains()
 T_FINAL = 0.2  # the toggle's fastest layer mode (4e3 1/s) is at t = 0.18 s on the paper move
-DTS = tuple(T_FINAL / n for n in (400, 320, 280, 250))  # 0.5-0.8 ms: around RK4's limit 2.785 / rate of its sliding mode
+DTS = tuple(T_FINAL / n for n in (1000, 320, 280, 250))  # 0.2 ms (resolved) and 0.63-0.8 ms, around RK4's limit on the sliding mode
 PER_DT = 64
 
 
