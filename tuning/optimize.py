@@ -78,30 +78,13 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
     def per_sample(z):
         g = gainparams.to_gains(z, names, bounds, base)
         ref = gainparams.to_reference(z, names, bounds, reference, q0)
-        def value(p, mu):
-            traj = one(g, ref, p, mu)
-            return _unstable_like_non_finite(objective(traj), traj.status == jm.Status.UNSTABLE_STEP)
-
-        return jax.vmap(value)(draws["params"], draws["mu"])
+        return jax.vmap(lambda p, mu: objective(one(g, ref, p, mu)))(draws["params"], draws["mu"])
 
     def loss(z):
         v = per_sample(z)
         return jnp.sum(risk_weights(v, risk, cvar_alpha) * v)
 
     return loss, per_sample
-
-
-@jax.custom_jvp
-def _unstable_like_non_finite(value, unstable):
-    """``value``, whose derivative is NaN where ``unstable``: a plant whose run took an unstable step
-    (``Status.UNSTABLE_STEP``) is dropped from the gradient like a plant whose sensitivities overflowed."""
-    return value
-
-
-@_unstable_like_non_finite.defjvp
-def _unstable_like_non_finite_jvp(primals, tangents):
-    value, unstable = primals
-    return value, jnp.where(unstable, jnp.nan, tangents[0])
 
 
 def risk_weights(values, risk="mean", cvar_alpha=0.2):

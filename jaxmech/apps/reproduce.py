@@ -138,6 +138,7 @@ def _robust_claims(robust: dict) -> list[dict]:
     for name, r in robust.items():
         st = r["settling_time_2pct_final"]
         pt = r["peak_torque"]
+        st, pt = _nan_for_none(st), _nan_for_none(pt)  # every draw failed (e.g. unstable step): no percentiles
         spread_st = (st["p95"] - st["p5"]) / st["p50"] if st["p50"] else float("inf")
         spread_pt = (pt["p95"] - pt["p5"]) / pt["p50"] if pt["p50"] else float("inf")
         rows.append(dict(
@@ -159,7 +160,8 @@ def _robust_report(robust: dict, m: dict) -> str:
              "peak |τ| p5 / p50 / p95 [N·m] | final |λ−λ_d| p95 [N] | time [s] |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, r in robust.items():
-        st, pt = r["settling_time_2pct_final"], r["peak_torque"]
+        st, pt = _nan_for_none(r["settling_time_2pct_final"]), _nan_for_none(r["peak_torque"])
+        r = {**r, "overshoot": _nan_for_none(r["overshoot"]), "force_error_final": _nan_for_none(r["force_error_final"])}
         lines.append(f"| {name} | {r['draws']} | {r['failed']} | {r['dt']:g} | {st['p5']:.3f} / {st['p50']:.3f} / "
                      f"{st['p95']:.3f} | {100 * r['overshoot']['p95']:.2f} | {pt['p5']:.4g} / {pt['p50']:.4g} / "
                      f"{pt['p95']:.4g} | {r['force_error_final']['p95']:.3g} | {r['seconds']:.1f} |")
@@ -223,6 +225,11 @@ def _report(claims, m, cases, elapsed) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _nan_for_none(stats: dict) -> dict:
+    """Percentiles with ``None`` (no successful draw) as NaN, for formatting."""
+    return {k: (float("nan") if v is None else v) for k, v in stats.items()}
 
 
 def _robust_study(name: str, gains: Gains, draws: int):
