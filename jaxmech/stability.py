@@ -38,8 +38,8 @@ TOLERANCE = 1e-9
 """Relative excess of ``|R|`` over 1 that counts as unstable on a linear mode (round-off margin)."""
 
 CHECK_EVERY = 10
-"""The rollout checks the step every this many steps (from step 0): about 8 % of an RK4 step
-(one fused linearisation per check, measured in ``docs/integrators.md``)."""
+"""The rollout checks the step every this many steps (from step 0): one fused linearisation per check.
+Measured (toggle, RK4, 2,000 steps, median of 5, side by side): +16 % a step at B = 1, +27-37 % at B = 256."""
 
 BISECTIONS = 60
 
