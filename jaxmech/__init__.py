@@ -5,7 +5,7 @@ first (the CLI and the tests do).  In float32 it warns once.  The layers, bottom
 listed in ``docs/architecture.md``.
 """
 
-from . import integrators, kinematics, loads, metrics, paper, reference, terms
+from . import integrators, kinematics, loads, metrics, paper, reference, schedule, terms
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, Gains, control, sliding_surface
 from .dynamics import applied_force, constraint_forces, forward_dynamics, multipliers, normal_forces
@@ -26,6 +26,7 @@ from .mechanisms import GEOMETRIES, PAPER_MECHANISMS, mechanism
 from .model import Body, Geometry, Mechanism
 from .montecarlo import MonteCarloResult, Spread, monte_carlo
 from .reference import Reference, periodic, quintic, setpoint
+from .schedule import Schedule
 from .simulate import MAX_STEPS, Trajectory, save_stride, simulate, suggested_dt
 from .status import Status
 from .terms import (
@@ -42,11 +43,11 @@ from .terms import (
 
 __all__ = [
     "Body", "ClosedLoop", "GAIN_NAMES", "GEOMETRIES", "Gains", "Geometry", "Loads", "MAX_STEPS", "Mechanism",
-    "MonteCarloResult", "PAPER_MECHANISMS", "Reference", "Spread", "Status", "Trajectory", "acceleration",
+    "MonteCarloResult", "PAPER_MECHANISMS", "Reference", "Schedule", "Spread", "Status", "Trajectory", "acceleration",
     "applied_force", "check_assembly", "christoffel", "constraint", "constraint_forces", "constraint_jacobian",
     "control", "coriolis_matrix", "energy", "forward_dynamics", "full_coordinates", "gravity_vector", "integrators",
     "is_singular", "kinematics", "kinetic_energy", "loads", "mass_matrix", "mechanism", "metrics", "model_terms",
     "monte_carlo", "multipliers", "newton_dependent", "normal_forces", "observe", "paper", "periodic",
-    "point_positions", "potential_energy", "quintic", "reduced_inertia", "reference", "save_stride", "setpoint",
+    "point_positions", "potential_energy", "quintic", "reduced_inertia", "reference", "save_stride", "schedule", "setpoint",
     "simulate", "slider_positions", "sliding_surface", "suggested_dt", "terms", "velocity_map", "velocity_map_rate",
 ]

@@ -41,7 +41,7 @@ class ClosedLoop:
         gains, reference: the law's gains and the desired motion and multiplier.
         loads: known slider forces (compensated) and friction (a disturbance), or ``None``.
         regressor: ``"reference"`` (Slotine–Li) or ``"desired"`` (Eq. 37); static.
-        switching: ``"sat"``, ``"tanh"`` or ``"sign"``; static.
+        switching: ``"sat"``, ``"tanh"``, ``"softsat"`` or ``"sign"``; static.
     """
 
     plant: Mechanism

@@ -7,8 +7,14 @@ With ``e = q − q_d`` (Eq. 13):
   Eqs. 18-21) ``Y1 α = M L q̈_r + N1 q̇_r + N_G`` with ``N1 = M L̇ + N_C L`` (Eq. 10);
   ``"desired"`` (Eq. 37) the same with ``q̇_d, q̈_d``;
 * switching ``φ = −ᾱ sw(Σ_j s1_j (LᵀY1)_j / ε)`` (Eq. 25) with ``sw`` = ``sign``,
-  ``sat`` (boundary layer, default) or ``tanh``;
+  ``sat`` (boundary layer, default), ``tanh`` or ``softsat`` (a smooth ``sat``, see :func:`switch`);
 * control ``U = Y1 φ − L s1 + Φ_Qᵀ λ_c − Q^A`` (Eq. 15), ``λ_c = λ_d − K(λ − λ_d)`` (Eq. 16).
+
+Any of ``Λ``, ``K``, ``ε``, ``ᾱ`` may be a :class:`jaxmech.schedule.Schedule` over an
+independent coordinate (gain scheduling over the crank angle): it is evaluated at the
+measured ``q``.  With a scheduled ``Λ(q)``, ``q̈_r`` is the exact time derivative of
+``q̇_r = q̇_d − Λ(q) e``: ``q̈_r = q̈_d − Λ ė − Λ'(q) q̇ e``, so that ``ṡ1 = q̈ − q̈_r`` as the
+proof needs.
 
 ``λ`` depends algebraically on ``λ_c``; :func:`jaxmech.dynamics.solve_loads` solves the
 loop exactly, giving ``λ = λ_d + (I + K)⁻¹ λ_m`` (``docs/theory.md``, "The exact force loop").
@@ -26,10 +32,12 @@ import jax.numpy as jnp
 
 from .dynamics import ForceFeedback, applied_force
 from .model import Mechanism, unknown_name
+from .schedule import is_schedule, value_and_rate, value_at
 from .terms import ModelTerms
 
 REGRESSORS = ("reference", "desired")
-SWITCHING = ("sat", "tanh", "sign")
+SWITCHING = ("sat", "tanh", "sign", "softsat")
+SOFTSAT_SHARPNESS = 5.0  # β of "softsat": within log(2)/(2β) = 0.069 of sat, at x = ±1
 GAIN_NAMES = ("Lambda", "K", "eps", "alpha_bar", "alpha")
 
 
@@ -47,6 +55,9 @@ class Gains:
         eps: ``ε``, boundary-layer width of ``sat``/``tanh`` [units of ``s1ᵀLᵀY1``, N·m·rad/s].
         alpha_bar: ``ᾱ``, switching amplitude [-] (the proof needs ``ᾱ ≥ |α|``).
         alpha: ``α``, the equivalent parameter of the ``r = 1`` regressor [-].
+
+    ``Lambda``, ``K``, ``eps`` and ``alpha_bar`` may each be a scalar
+    :class:`~jaxmech.schedule.Schedule` instead (a gain scheduled over the crank angle).
     """
 
     Lambda: jax.Array | float = 5.0
@@ -56,8 +67,14 @@ class Gains:
     alpha: jax.Array | float = 1.0
 
     def as_dict(self) -> dict:
-        """``{name: float}`` of scalar gains (for reports and JSON)."""
-        return {k: float(getattr(self, k)) for k in GAIN_NAMES}
+        """``{name: float}`` of scalar gains (for reports and JSON); a schedule as ``{"values", "lo", "hi", "coordinate"}``."""
+        return {k: _gain_json(getattr(self, k)) for k in GAIN_NAMES}
+
+
+def _gain_json(gain):
+    if is_schedule(gain):
+        return {"values": [float(v) for v in gain.values], "lo": gain.lo, "hi": gain.hi, "coordinate": gain.coordinate}
+    return float(gain)
 
 
 def as_matrix(x, k: int, dtype) -> jax.Array:
@@ -66,12 +83,26 @@ def as_matrix(x, k: int, dtype) -> jax.Array:
     return x * jnp.eye(k, dtype=dtype) if x.ndim == 0 else x.reshape(k, k)
 
 
+def _log_cosh(y):
+    a = jnp.abs(y)
+    return a + jnp.log1p(jnp.exp(-2.0 * a))  # log cosh y + log 2, overflow-free
+
+
 def switch(name: str, x):
-    """``sgn``, ``sat`` (clip to [−1, 1]) or ``tanh`` of ``x`` (already divided by ε)."""
+    """``sgn``, ``sat`` (clip to [−1, 1]), ``tanh`` or ``softsat`` of ``x`` (already divided by ε).
+
+    ``softsat`` is a smooth ``sat``: ``(log cosh β(x+1) − log cosh β(x−1)) / 2β`` with
+    ``β`` = :data:`SOFTSAT_SHARPNESS`, odd, increasing from −1 to 1, slope ``tanh(β) ≈ 1`` at 0,
+    and within ``log 2 / 2β`` of ``sat`` everywhere (the largest gap at ``x = ±1``; ``tanh`` is
+    0.24 below ``sat`` there).  A tuning surrogate for ``sat`` (:mod:`tuning.surrogate`).
+    """
     if name == "sat":
         return jnp.clip(x, -1.0, 1.0)
     if name == "tanh":
         return jnp.tanh(x)
+    if name == "softsat":
+        b = SOFTSAT_SHARPNESS
+        return (_log_cosh(b * (x + 1.0)) - _log_cosh(b * (x - 1.0))) / (2.0 * b)
     if name == "sign":
         return jnp.sign(x)
     raise ValueError(unknown_name("switching", name, SWITCHING))
@@ -81,11 +112,12 @@ class ControlOutput(NamedTuple):
     U_m: jax.Array  # U without the force command: Y1 φ − L s1 − Q^A_known, shape (n,)
     s1: jax.Array  # sliding surface, shape (n−m,)
     feedback: ForceFeedback
+    phi: jax.Array = None  # the switching term φ = −ᾱ sw(σ/ε) [-]
 
 
-def sliding_surface(gains: Gains, e, e_dot):
-    """``s1 = ė + Λ e`` (Eq. 14)."""
-    Lam = as_matrix(gains.Lambda, e.shape[0], e.dtype)
+def sliding_surface(gains: Gains, e, e_dot, q=None):
+    """``s1 = ė + Λ e`` (Eq. 14); ``q`` (the measured angle) is needed where ``Λ`` is a schedule."""
+    Lam = as_matrix(value_at(gains.Lambda, q), e.shape[0], e.dtype)
     return e_dot + Lam @ e
 
 
@@ -104,21 +136,24 @@ def control(
     measured ``(q, q̇)``; ``slider_force`` the known loads it compensates (``Q^A``).
     """
     dtype = terms.M.dtype
-    Lam = as_matrix(gains.Lambda, controller.dof, dtype)
+    Lam_value, Lam_rate = value_and_rate(gains.Lambda, q, qd)  # Λ and dΛ/dt (None for a constant Λ)
+    Lam = as_matrix(Lam_value, controller.dof, dtype)
     e, e_dot = q - q_d, qd - qd_d
-    s1 = sliding_surface(gains, e, e_dot)
+    s1 = e_dot + Lam @ e
     N1 = terms.M @ terms.Ld + terms.Nc @ terms.L
     if regressor == "reference":
         v, a = qd_d - Lam @ e, qdd_d - Lam @ e_dot
+        if Lam_rate is not None:
+            a = a - Lam_rate * e
     elif regressor == "desired":
         v, a = qd_d, qdd_d
     else:
         raise ValueError(unknown_name("regressor", regressor, REGRESSORS))
     Y1 = (terms.M @ terms.L @ a + N1 @ v + terms.gravity) / gains.alpha
     sigma = s1 @ (terms.L.T @ Y1)
-    phi = -gains.alpha_bar * switch(switching, sigma / gains.eps)
+    phi = -value_at(gains.alpha_bar, q) * switch(switching, sigma / value_at(gains.eps, q))
     QA = applied_force(controller, terms.Q, slider_force) if controller.geometry.sliders else jnp.zeros_like(Y1)
     U_m = Y1 * phi - terms.L @ s1 - QA
     m = controller.m
-    feedback = ForceFeedback(terms.Phi_Q, as_matrix(gains.K, m, dtype), jnp.broadcast_to(lam_d, (m,)).astype(dtype))
-    return ControlOutput(U_m, s1, feedback)
+    feedback = ForceFeedback(terms.Phi_Q, as_matrix(value_at(gains.K, q), m, dtype), jnp.broadcast_to(lam_d, (m,)).astype(dtype))
+    return ControlOutput(U_m, s1, feedback, phi)

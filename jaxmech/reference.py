@@ -6,6 +6,13 @@ A :class:`Reference` is a pytree (its kind static), so batches of references ``v
 * :func:`quintic`: smooth point-to-point move from ``q_start`` to ``q_end`` in ``duration``
   seconds with zero velocity and acceleration at both ends, then held.
 * :func:`periodic`: ``q_d = q_center + amplitude sin(2π t / period)``.
+* :func:`spline`: a move ``q_start → q_end`` shaped by knots:
+  ``q_d = q_start + (q_end − q_start) s(t)`` with ``s`` the uniform cubic B-spline of
+  :mod:`jaxmech.schedule` over ``[0, duration]`` whose coefficients are
+  ``[0, 0, 0, p_1, …, p_m, 1, 1, 1]`` (``p`` = ``points``, fractions of the move), then held.
+  The three zeros and ones make ``s``, ``ṡ`` and ``s̈`` zero at the start and ``s = 1``,
+  ``ṡ = s̈ = 0`` at the end; ``q̈_d`` is continuous.  Increasing ``points`` give a monotone
+  move (a B-spline with monotone coefficients is monotone).
 
 ``λ_d(t) = lambda_d + lambda_amplitude sin(2π t / lambda_period)`` (constant by default) [N].
 """
@@ -18,17 +25,20 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-KINDS = ("setpoint", "quintic", "periodic")
+from .schedule import spline as _bspline
+
+KINDS = ("setpoint", "quintic", "periodic", "spline")
 
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["q_start", "q_end", "duration", "amplitude", "period", "lambda_d", "lambda_amplitude", "lambda_period"],
+    data_fields=["q_start", "q_end", "duration", "amplitude", "period", "lambda_d", "lambda_amplitude", "lambda_period",
+                 "points"],
     meta_fields=["kind"],
 )
 @dataclass(frozen=True)
 class Reference:
-    """A desired motion and multiplier.  Build it with :func:`setpoint`, :func:`quintic`, :func:`periodic`."""
+    """A desired motion and multiplier.  Build it with :func:`setpoint`, :func:`quintic`, :func:`periodic`, :func:`spline`."""
 
     kind: str
     q_start: jax.Array
@@ -39,12 +49,14 @@ class Reference:
     lambda_d: jax.Array
     lambda_amplitude: jax.Array
     lambda_period: jax.Array
+    points: jax.Array  # the spline's interior control points (empty for the other kinds)
 
 
-def _ref(kind, q_start, q_end, duration=1.0, amplitude=0.0, period=1.0, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0):
+def _ref(kind, q_start, q_end, duration=1.0, amplitude=0.0, period=1.0, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0,
+         points=()):
     f = lambda x: jnp.atleast_1d(jnp.asarray(x, dtype=jnp.result_type(float)))  # noqa: E731
     return Reference(kind, f(q_start), f(q_end), f(duration)[0], f(amplitude), f(period)[0], f(lambda_d),
-                     f(lambda_amplitude), f(lambda_period)[0])
+                     f(lambda_amplitude), f(lambda_period)[0], jnp.asarray(points, dtype=jnp.result_type(float)).reshape(-1))
 
 
 def setpoint(q_d, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
@@ -64,6 +76,12 @@ def periodic(q_center, amplitude, period, lambda_d=0.0, lambda_amplitude=0.0, la
                 lambda_amplitude=lambda_amplitude, lambda_period=lambda_period)
 
 
+def spline(q_start, q_end, duration, points, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
+    """A move ``q_start → q_end`` [rad] over ``duration`` [s] shaped by the control points ``points`` (fractions of the move)."""
+    return _ref("spline", q_start, q_end, duration, lambda_d=lambda_d, lambda_amplitude=lambda_amplitude,
+                lambda_period=lambda_period, points=points)
+
+
 def evaluate(ref: Reference, t):
     """``(q_d, q̇_d, q̈_d, λ_d)`` at time ``t`` [s]."""
     w_l = 2.0 * jnp.pi / ref.lambda_period
@@ -78,6 +96,12 @@ def evaluate(ref: Reference, t):
         h = 10 * s**3 - 15 * s**4 + 6 * s**5
         dh = (30 * s**2 - 60 * s**3 + 30 * s**4) / T * inside
         ddh = (60 * s - 180 * s**2 + 120 * s**3) / T**2 * inside
+        delta = ref.q_end - ref.q_start
+        return ref.q_start + delta * h, delta * dh, delta * ddh, lam_d
+    if ref.kind == "spline":
+        pad = jnp.zeros((3,), ref.points.dtype)
+        c = jnp.concatenate([pad, ref.points, pad + 1.0])
+        h, dh, ddh = _bspline(c, 0.0, ref.duration, t)
         delta = ref.q_end - ref.q_start
         return ref.q_start + delta * h, delta * dh, delta * ddh, lam_d
     if ref.kind == "periodic":

@@ -28,6 +28,7 @@ from .kinematics import check_assembly, placement, velocity_map
 from .loads import Loads
 from .model import Mechanism, all_concrete, unknown_name
 from .reference import KINDS, Reference
+from .schedule import coefficients, is_schedule
 from .status import Status
 from .terms import reduced_inertia
 
@@ -187,18 +188,23 @@ def _max_rate(mech, q_start, q_end):
 def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
     """Raise ``ValueError`` naming the first gain that is non-finite, negative or of the wrong shape."""
     for name in GAIN_NAMES:
-        v = np.asarray(getattr(gains, name), dtype=float)
+        gain = getattr(gains, name)
+        if is_schedule(gain) and name == "alpha":
+            raise ValueError("alpha (the regressor's model parameter) cannot be scheduled")
+        if is_schedule(gain) and not 0 <= gain.coordinate < mech.dof:
+            raise ValueError(f"gain {name} is scheduled on coordinate {gain.coordinate}; {mech.name} has {mech.dof}")
+        v = coefficients(gain)  # a schedule lies between its smallest and largest coefficient
         if not np.all(np.isfinite(v)):
             raise ValueError(f"gain {name}={v.tolist()} is not finite")
         if name != "alpha" and np.any(v < 0):
             raise ValueError(f"gain {name}={v.tolist()} must be non-negative")
         expected = {"Lambda": mech.dof, "K": mech.m}.get(name)
-        if expected and v.ndim and v.shape != (expected, expected):
+        if expected and v.ndim and not is_schedule(gain) and v.shape != (expected, expected):
             raise ValueError(f"gain {name} has shape {v.shape}; {mech.name} needs a scalar or ({expected}, {expected})")
-    if np.any(np.asarray(gains.Lambda) == 0) and np.ndim(gains.Lambda) == 0:
+    if np.any(coefficients(gains.Lambda) == 0) and (np.ndim(gains.Lambda) == 0 or is_schedule(gains.Lambda)):
         raise ValueError("gain Lambda=0 gives no position feedback: it must be > 0")
-    if switching in ("sat", "tanh") and not np.all(np.asarray(gains.eps, float) > 0):
-        raise ValueError(f"gain eps={np.asarray(gains.eps).tolist()} must be > 0 with switching={switching!r}")
+    if switching in ("sat", "tanh", "softsat") and not np.all(coefficients(gains.eps) > 0):
+        raise ValueError(f"gain eps={coefficients(gains.eps).tolist()} must be > 0 with switching={switching!r}")
     if float(np.asarray(gains.alpha)) == 0:
         raise ValueError("gain alpha=0: the regressor Y1 = (...)/alpha is undefined")
 
@@ -245,7 +251,7 @@ def simulate(
     Args:
         plant: the simulated mechanism (:func:`jaxmech.mechanism`; a variant by ``with_params``).
         gains: :class:`~jaxmech.control.Gains`.
-        reference: :func:`~jaxmech.reference.setpoint`, ``quintic`` or ``periodic``.
+        reference: :func:`~jaxmech.reference.setpoint`, ``quintic``, ``periodic`` or ``spline``.
         q0, qd0: initial crank angle(s) and rate(s), length ``n−m`` [rad, rad/s]; default the
             geometry's ``q0`` at rest.
         t_final, dt: horizon and fixed step [s]; ``t_final/dt`` must be an integer multiple of
@@ -256,7 +262,7 @@ def simulate(
         loads: known slider forces and friction on the plant (:class:`~jaxmech.loads.Loads`).
         save_every: keep every k-th step (decimation); :func:`save_stride` picks one.
         regressor: ``"reference"`` (Slotine–Li, default) or ``"desired"`` (Eq. 37).
-        switching: ``"sat"`` (default), ``"tanh"`` or ``"sign"``.
+        switching: ``"sat"`` (default), ``"tanh"``, ``"softsat"`` or ``"sign"``.
         integrator: ``"rk4"`` (default), ``"euler"``, ``"semi_implicit_euler"``, ``"heun"``.
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.

@@ -8,6 +8,12 @@ end through the integrator: forward mode (``jax.jacfwd``) for a handful of gains
 reverse mode with a ``jax.checkpoint`` per step for many (``mode="auto"`` picks forward
 for up to 8 values: a forward-mode gradient costs ``n + 1`` rollouts, reverse mode ~10 measured).
 
+During tuning the law is a :class:`~tuning.surrogate.Surrogate` of the user's: by default
+(:data:`DEFAULT_SURROGATE`) the user's ``sat`` with the boundary layer bounded below by what the
+step resolves along the reference being tuned (``ε/ᾱ ≥ ρ``, ``floor_reference``), so that the
+exact gradient describes the loss's trend at the scale of an optimiser step
+(``benchmarks/descent.py``); ``Surrogate()`` tunes the law unchanged.
+
 Checkpoints (``checkpoint.json``: iterate, optimiser state, history, configuration) are
 written atomically every ``checkpoint_every`` steps and on Ctrl-C; ``resume=True``
 continues bit-for-bit.  A non-finite loss or gradient stops the run with
@@ -34,6 +40,10 @@ from jaxmech.model import unknown_name
 
 from . import params as gainparams
 from .objective import Objective
+from .surrogate import Surrogate, widened
+
+DEFAULT_SURROGATE = Surrogate(floor_reference=True)
+"""The tuner's default law during tuning: the user's, with ``ε/ᾱ`` floored along the reference (see the module docstring)."""
 
 
 class TuningError(ValueError):
@@ -49,6 +59,7 @@ class TuneResult:
     best_step: int | None = None
     mode: str = "forward"  # how the gradients were taken: "forward" or "reverse"
     reference: object = None  # the reference the tuned gains go with (the given one unless move_time was tuned)
+    eps_floor: float | None = None  # ρ: the tuned ε includes ρ ᾱ (None: no floor)
 
 
 def training_plants(mech, spread, n, seed) -> dict:
@@ -60,31 +71,52 @@ def training_plants(mech, spread, n, seed) -> dict:
 
 
 def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
-              risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False):
+              risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False, switching="sat",
+              surrogate: Surrogate | None = None, move_time=None):
     """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable.
 
     ``z`` holds ``names`` in the unconstrained space of :mod:`tuning.params`; the other gains
     are ``base``'s.  With ``move_time`` among ``names``, ``reference`` (a set-point) becomes a
-    minimum-jerk move to it from ``q0``.
+    minimum-jerk move to it from ``q0``; with ``move_knots[n]``, a spline move (over the tuned
+    ``move_time``, or the fixed ``move_time`` given here).  Schedules ``name[n]`` span ``[q0, q_d]``.
+
+    ``switching`` is the user's law; ``surrogate`` (:class:`tuning.surrogate.Surrogate`, default
+    ``Surrogate()``: the law unchanged) what the law is during tuning.  Both returned functions
+    take an optional second argument ``widen``, the continuation factor on ``ε`` (``None``: 1).
     """
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
     save_every = jm.save_stride(t_final, dt, save_dt)
+    sur = surrogate or Surrogate()
+    law = sur.switching or switching
+    domain = schedule_domain(q0, reference)
+    shifts = sur.directions(gainparams.total_size(names))
 
     def one(gains, ref, p, mu):
         loads = jm.Loads(coulomb=mu) if friction else None
         return jm.simulate(mech.with_params(**p), gains, ref, q0, jnp.zeros_like(q0), t_final, dt, controller=mech,
-                           save_every=save_every, loads=loads, checkpoint=checkpoint)
+                           save_every=save_every, loads=loads, switching=law, checkpoint=checkpoint)
 
-    def per_sample(z):
-        g = gainparams.to_gains(z, names, bounds, base)
-        ref = gainparams.to_reference(z, names, bounds, reference, q0)
+    def unsmoothed(z, widen):
+        ref = gainparams.to_reference(z, names, bounds, reference, q0, move_time)
+        g = gainparams.to_gains(z, names, bounds, base, domain, sur.floor(mech, ref, dt))
+        g = g if widen is None else widened(g, widen)
         return jax.vmap(lambda p, mu: objective(one(g, ref, p, mu)))(draws["params"], draws["mu"])
 
-    def loss(z):
-        v = per_sample(z)
+    def per_sample(z, widen=None):
+        if shifts is None:
+            return unsmoothed(z, widen)
+        return jnp.mean(jax.vmap(lambda d: unsmoothed(z + d, widen))(shifts), axis=0)
+
+    def loss(z, widen=None):
+        v = per_sample(z, widen)
         return jnp.sum(risk_weights(v, risk, cvar_alpha) * v)
 
     return loss, per_sample
+
+
+def schedule_domain(q0, reference):
+    """``(q0, q_d)``: the crank-angle range a schedule ``name[n]`` spans (the move being tuned)."""
+    return float(np.ravel(np.asarray(q0))[0]), float(np.ravel(np.asarray(reference.q_end))[0])
 
 
 def risk_weights(values, risk="mean", cvar_alpha=0.2):
@@ -99,8 +131,8 @@ def risk_weights(values, risk="mean", cvar_alpha=0.2):
 def _and_value(f):
     """``z -> (f(z), f(z))`` from one evaluation: with ``has_aux``, jacfwd returns the primal it computed anyway."""
 
-    def both(z):
-        v = f(z)
+    def both(z, *args):
+        v = f(z, *args)
         return v, v
 
     return both
@@ -114,8 +146,8 @@ def _clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip):
     stick–slip under the switching term) contributes none and is counted in ``dropped``.
     """
 
-    def value_and_grad(z):
-        jac, v = jax.jacfwd(_and_value(per_sample), has_aux=True)(z)
+    def value_and_grad(z, widen=None):
+        jac, v = jax.jacfwd(_and_value(per_sample), has_aux=True)(z, *(() if widen is None else (widen,)))
         norms = jnp.linalg.norm(jac, axis=-1)
         finite = jnp.isfinite(norms)
         scale = jnp.where(finite, jnp.minimum(1.0, sample_clip / jnp.where(finite & (norms > 0), norms, 1.0)), 0.0)
@@ -163,7 +195,7 @@ def check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, m
         jm.montecarlo.validate_spread(spread, mech)
         if not (isinstance(batch, int) and batch >= 1):
             raise ValueError(f"batch={batch} must be a positive integer")
-    mode = ("forward" if len(names) <= 8 else "reverse") if mode == "auto" else mode
+    mode = ("forward" if gainparams.total_size(names) <= 8 else "reverse") if mode == "auto" else mode
     if sample_clip is not None and not (sample_clip > 0 and mode == "forward"):
         raise ValueError(f"sample_clip={sample_clip} must be > 0, with forward-mode gradients (mode={mode!r})")
     return bounds, mode
@@ -174,11 +206,12 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
          batch: int = 16, seed: int = 0, risk: str = "mean", cvar_alpha: float = 0.2, mode: str = "auto",
          t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
          progress: Callable[[dict], None] | None = None, move_time: float | None = None,
-         sample_clip: float | None = None) -> TuneResult:
+         sample_clip: float | None = None, switching: str = "sat", surrogate: Surrogate | None = None) -> TuneResult:
     """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax.
 
     ``progress`` is called with each step's history record (``step``, ``loss``, ``grad_norm``,
-    ``rollouts``, ``rollouts_per_s``, ``gains``, ``dropped``); the CLI prints it as a line.
+    ``rollouts``, ``rollouts_per_s``, ``gains``, ``dropped``, ``fell``, ``fell_fraction``); the CLI
+    prints it as a line.
 
     ``names`` are gains of :class:`jaxmech.Gains` and optionally ``move_time`` (start value
     ``move_time``, default :data:`tuning.params.MOVE_TIME_INIT`), which turns the set-point
@@ -191,19 +224,34 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     The default optimiser is Adam (learning rate 0.1) after clipping the gradient to norm 1:
     through a thin boundary layer the exact gradient of a switching law can spike by many orders
     of magnitude for one step, and unclipped that spike would steer Adam's moments for dozens
-    of steps.  The result holds the iterate with the lowest training loss seen (``best_step``).
+    of steps.  The result holds the iterate with the lowest training loss seen (``best_step``;
+    with continuation, among the iterates at the final ``ε`` only).
+
+    ``switching`` is the user's law; ``surrogate`` (:class:`tuning.surrogate.Surrogate`, default
+    :data:`DEFAULT_SURROGATE`) changes it during tuning (smooth switching, a floor on ``ε/ᾱ``,
+    continuation in ``ε``, Gaussian smoothing).  The returned gains include the floor (the ``ε``
+    the law used), so that the user's law at them is what was tuned.
+
+    Gradient diagnostic: ``history[i]["fell"]`` says whether the loss fell over the step taken
+    from iterate ``i−1`` (recorded from ``i = 1``; under continuation only between iterates at
+    the same ``ε``), ``history[i]["agreement"]`` is that change over its first-order prediction
+    ``g_{i−1}·(z_i − z_{i−1})`` (1 where the exact gradient describes the loss at the step's
+    scale; ≤ 0 where it points the wrong way), ``history[i]["fell_fraction"]`` the fraction of
+    the steps so far whose loss fell.
     """
     names = tuple(names)
     bounds, mode = check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip)
     init = init or jm.Gains()
+    surrogate = DEFAULT_SURROGATE if surrogate is None else surrogate
     draws = training_plants(mech, spread, batch if spread is not None else 1, seed)
     friction = spread is not None and spread.friction is not None
     loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt,
-                                 risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"))
+                                 risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"),
+                                 switching=switching, surrogate=surrogate, move_time=move_time)
     if sample_clip is None and mode == "forward":
-        value_and_grad = jax.jit(lambda z: (lambda g, v: (v, g, 0))(*jax.jacfwd(_and_value(loss), has_aux=True)(z)))
+        value_and_grad = jax.jit(lambda z, w: (lambda g, v: (v, g, 0))(*jax.jacfwd(_and_value(loss), has_aux=True)(z, w)))
     elif sample_clip is None:
-        value_and_grad = jax.jit(lambda z: (*jax.value_and_grad(loss)(z), 0))
+        value_and_grad = jax.jit(lambda z, w: (*jax.value_and_grad(loss)(z, w), 0))
     else:
         value_and_grad = jax.jit(_clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip))
     opt = optimizer or default_optimizer()
@@ -213,13 +261,16 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         update = jax.jit(lambda g, state, z, val: opt.update(g, state, z))
     z = gainparams.from_gains(init, names, bounds, move_time)
     state = opt.init(z)
+    if surrogate.widen_steps and optax.tree_utils.tree_get(state, "num_linesearch_steps", default=None) is not None:
+        raise ValueError("continuation in eps (widen_steps) changes the loss between steps; it needs an optimiser "
+                         "without a line search (Adam)")
     config = {"mechanism": mech.name, "params": {k: float(v) for k, v in mech.params.items()},
               "objective": {"weights": objective.weights, "band": objective.band, "smooth": objective.smooth,
                             "torque_limit": objective.torque_limit},
-              "names": list(names), "bounds": bounds, "init": {k: float(np.asarray(v)) for k, v in asdict(init).items()},
+              "names": list(names), "bounds": bounds, "init": init.as_dict(),
               "spread": asdict(spread) if spread is not None else None, "batch": batch, "seed": seed, "risk": risk,
               "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt, "move_time": move_time,
-              "sample_clip": sample_clip}
+              "sample_clip": sample_clip, "switching": switching, "surrogate": asdict(surrogate)}
     config = json.loads(json.dumps(config, default=str))
     history, start = [], 0
     best = (math.inf, z)
@@ -230,30 +281,45 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             z, state, start, history, best = _load(ck_path, config, state)
         elif resume:
             raise TuningError(f"cannot resume: {ck_path} does not exist")
-    batch_size = draws["mu"].shape[0]
-    rollouts_per_step = batch_size * ((len(names) + 1) if mode == "forward" else 3)
+    batch_size = draws["mu"].shape[0] * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
+    # forward mode: a primal and n tangents; reverse mode counted as 3 rollouts (its measured cost is
+    # higher: benchmarks/run.py's gradient rows)
+    rollouts_per_step = batch_size * ((gainparams.total_size(names) + 1) if mode == "forward" else 3)
     t0, rollouts0 = time.perf_counter(), (history[-1]["rollouts"] if history else 0)
     step = start
     try:
         while step < steps:
-            val, g, dropped = value_and_grad(z)
+            widen = surrogate.widening(step)
+            val, g, dropped = value_and_grad(z, None if widen == 1.0 else jnp.asarray(widen))
             val, gnorm, dropped = float(val), float(jnp.linalg.norm(g)), int(dropped)
             if not (math.isfinite(val) and math.isfinite(gnorm)):
                 cause = "loss" if not math.isfinite(val) else "gradient"
                 raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
             tuned = gainparams.values(z, names, bounds)
-            if val < best[0]:
+            if val < best[0] and widen == 1.0:  # losses at a widened ε are another function: not compared
                 best = (val, z)
             updates, new_state = update(g, state, z, val)
             new_z = optax.apply_updates(z, updates)
             rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step \
                 + batch_size * _line_search_evaluations(new_state)
-            history.append({"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
-                            "gains": {n: float(v) for n, v in tuned.items()}, **({"dropped": dropped} if dropped else {})})
+            entry = {"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
+                     "gains": {n: np.asarray(v).tolist() for n, v in tuned.items()}, **({"dropped": dropped} if dropped else {})}
+            if widen != 1.0:
+                entry["widen"] = widen
+            previous = history[-1] if history else None
+            if previous is not None and "predicted" in previous and previous.get("widen", 1.0) == widen:
+                change = val - previous["loss"]
+                entry["fell"] = bool(change < 0)
+                entry["agreement"] = change / previous["predicted"] if previous["predicted"] != 0 else None
+            fell = [h["fell"] for h in history + [entry] if "fell" in h]
+            if fell:
+                entry["fell_fraction"] = sum(fell) / len(fell)
+            history.append(entry)
             if not bool(jnp.all(jnp.isfinite(new_z))):
                 raise TuningError(f"non-finite gains after the update of step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
+            history[-1]["predicted"] = float(jnp.dot(g, new_z - z))  # first-order change of the loss over this step
             z, state = new_z, new_state
             step += 1
             if progress is not None:
@@ -266,10 +332,13 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             _save(ck_path, z, state, step, history, config, best)
         raise
     best_z = best[1] if math.isfinite(best[0]) else z
-    best_step = next((h["step"] for h in history if h["loss"] == best[0]), None)
+    best_step = next((h["step"] for h in history if h["loss"] == best[0] and "widen" not in h), None)
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
-    return TuneResult(gainparams.to_gains(best_z, names, bounds, init), init, history, np.asarray(best_z), best_step, mode,
-                      gainparams.to_reference(best_z, names, bounds, reference, q0))
+    best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
+    rho = surrogate.floor(mech, best_ref, dt)
+    rho = None if rho is None else float(rho)
+    return TuneResult(gainparams.to_gains(best_z, names, bounds, init, schedule_domain(q0, reference), rho), init, history,
+                      np.asarray(best_z), best_step, mode, best_ref, rho)
 
 
 def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.GradientTransformation:

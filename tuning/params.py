@@ -9,82 +9,197 @@ Besides the gains of :class:`jaxmech.Gains`, ``move_time`` [s] shapes the refere
 set-point ``q_d`` becomes a minimum-jerk move from the initial angle to ``q_d`` over
 ``move_time`` seconds (:func:`jaxmech.reference.quintic`), a trajectory prefilter in front of
 the same control law.  It is tuned only when named.
+
+Many values (``name[n]``, ``n`` tuned numbers each):
+
+* ``Lambda[n]``, ``K[n]``, ``eps[n]``, ``alpha_bar[n]``: the gain scheduled over the crank
+  angle, a :class:`jaxmech.schedule.Schedule` (cubic B-spline, ``n ≥ 4`` coefficients) over
+  the move ``[q0, q_d]``; each coefficient has the gain's bounds and transform, so the
+  schedule stays inside them everywhere.  Tuning starts from the constant schedule of the
+  initial gain.
+* ``move_knots[n]``: the set-point becomes a :func:`jaxmech.reference.spline` move over
+  ``move_time`` (tuned or fixed) whose shape is set by ``n ≥ 1`` positive segment weights
+  ``w`` (bounds ``(0.01, 1)``, log scale; ``n ≥ 2``): the control points are
+  ``p_i = Σ_{j≤i} w_j / Σ w``, ``i = 0 … n−2``, increasing, so the move is monotone.  The weights' common scale does not
+  matter (one flat direction); tuning starts from equal weights.
+
+``eps_floor = ρ`` (optional, :func:`to_gains`) bounds the boundary layer below by what the
+step resolves: the law gets ``ε + ρ ᾱ`` (pointwise for schedules), so ``ε/ᾱ ≥ ρ``
+(:func:`tuning.surrogate.layer_floor` computes ``ρ`` from ``dt``).
 """
 
 from __future__ import annotations
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxmech import GAIN_NAMES, Gains, reference as references
+from jaxmech import schedule as schedules
 from jaxmech.model import unknown_name
 
 GAINS = tuple(n for n in GAIN_NAMES if n != "alpha")  # α is the regressor's equivalent parameter, not a tuning knob
 TUNABLE = GAINS + ("move_time",)
+VECTORS = GAINS + ("move_knots",)  # may be named as name[n]
 DEFAULT_BOUNDS = {"Lambda": (0.5, 50.0), "K": (0.0, 500.0), "eps": (0.01, 10.0), "alpha_bar": (0.1, 10.0),
-                  "move_time": (0.05, 2.0)}
+                  "move_time": (0.05, 2.0), "move_knots": (0.01, 1.0)}
 MOVE_TIME_INIT = 0.5  # [s], where tuning starts move_time unless told otherwise
 
 
+def split(name: str):
+    """``"Lambda[12]" -> ("Lambda", 12)``; ``"Lambda" -> ("Lambda", None)``."""
+    m = re.fullmatch(r"([A-Za-z_]+)\[(\d+)\]", name)
+    return (m.group(1), int(m.group(2))) if m else (name, None)
+
+
+def size(name: str) -> int:
+    """How many numbers of ``z`` a name takes."""
+    return split(name)[1] or 1
+
+
+def total_size(names) -> int:
+    return sum(size(n) for n in names)
+
+
 def check(names, bounds) -> dict:
-    """Validate the tunable set and bounds; return the bounds for ``names``."""
+    """Validate the tunable set and bounds; return the bounds for ``names``.
+
+    ``bounds`` may name a vector value by its full name (``"Lambda[12]"``) or its base name.
+    """
     if not names:
         raise ValueError("nothing to tune: name at least one of " + ", ".join(TUNABLE))
     out = {}
-    for n in names:
-        if n not in TUNABLE:
-            raise ValueError(unknown_name("gain", n, TUNABLE))
-        lo, hi = (bounds or {}).get(n, DEFAULT_BOUNDS[n])
+    seen = set()
+    for full in names:
+        n, k = split(full)
+        if not ((k is None and n in TUNABLE) or (k is not None and n in VECTORS)):
+            raise ValueError(unknown_name("gain", full, TUNABLE + tuple(v + "[n]" for v in VECTORS)))
+        if n in seen:
+            raise ValueError(f"{n} is named twice in {', '.join(names)}")
+        seen.add(n)
+        if k is not None and n in GAINS and k < schedules.MIN_COEFFICIENTS:
+            raise ValueError(f"{full}: a schedule needs at least {schedules.MIN_COEFFICIENTS} coefficients")
+        if n == "move_knots" and k < 2:
+            raise ValueError(f"{full}: the shape needs at least two segment weights")
+        lo, hi = (bounds or {}).get(full, (bounds or {}).get(n, DEFAULT_BOUNDS[n]))
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"bounds for {n}: lower {lo} must be < upper {hi}")
         if n != "K" and not lo > 0:
             raise ValueError(f"bounds for {n}: the lower bound {lo} must be > 0")
         if n == "K" and lo < 0:
             raise ValueError(f"bounds for K: the lower bound {lo} must be >= 0")
-        out[n] = (float(lo), float(hi))
+        out[full] = (float(lo), float(hi))
     return out
 
 
 def _log_scale(name, lo):
-    return lo > 0 and name != "K"
+    return lo > 0 and split(name)[0] != "K"
 
 
 def values(z, names, bounds) -> dict:
-    """``{name: value}`` of the tuned values at ``z``."""
+    """``{name: value}`` of the tuned values at ``z`` (a vector for ``name[n]``)."""
     out = {}
-    for i, n in enumerate(names):
+    i = 0
+    for n in names:
         lo, hi = bounds[n]
-        s = jax.nn.sigmoid(z[i])
+        k = size(n)
+        s = jax.nn.sigmoid(z[i:i + k] if split(n)[1] is not None else z[i])
         v = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * s) if _log_scale(n, lo) else lo + (hi - lo) * s
         out[n] = jnp.clip(v, lo, hi)  # exp(log hi) can round one ulp past hi
+        i += k
     return out
 
 
-def to_gains(z, names, bounds, base: Gains) -> Gains:
-    tuned = {k: v for k, v in values(z, names, bounds).items() if k in GAINS}
-    return Gains(**{**{k: getattr(base, k) for k in GAIN_NAMES}, **tuned})
+def to_gains(z, names, bounds, base: Gains, domain=None, eps_floor=None) -> Gains:
+    """The :class:`jaxmech.Gains` at ``z``: ``base``'s, with the tuned ones replaced.
+
+    ``domain = (q0, q_d)`` is the crank-angle range of the schedules (needed for ``name[n]``);
+    ``eps_floor = ρ`` adds ``ρ ᾱ`` to ``ε`` (see the module docstring).
+    """
+    gains = {k: getattr(base, k) for k in GAIN_NAMES}
+    for full, v in values(z, names, bounds).items():
+        n, k = split(full)
+        if n not in GAINS:
+            continue
+        if k is None:
+            gains[n] = v
+        else:
+            if domain is None:
+                raise ValueError(f"{full} is a schedule over the crank angle: to_gains needs domain=(q0, q_d)")
+            lo, hi = (float(np.ravel(np.asarray(d))[0]) for d in domain)
+            gains[n] = schedules.Schedule(v, min(lo, hi), max(lo, hi))
+    if eps_floor is not None:
+        gains["eps"] = _add_floor(gains["eps"], gains["alpha_bar"], eps_floor)
+    return Gains(**gains)
 
 
-def to_reference(z, names, bounds, reference, q0):
-    """``reference``, or with ``move_time`` tuned, the minimum-jerk move ``q0 → q_d`` over it."""
-    if "move_time" not in names:
+def _add_floor(eps, alpha_bar, rho):
+    """``ε + ρ ᾱ`` for constants and schedules (schedules add coefficient by coefficient)."""
+    e_s, a_s = schedules.is_schedule(eps), schedules.is_schedule(alpha_bar)
+    if not e_s and not a_s:
+        return eps + rho * alpha_bar
+    if e_s and not a_s:
+        return schedules.Schedule(eps.values + rho * alpha_bar, eps.lo, eps.hi, eps.coordinate)
+    if a_s and not e_s:
+        return schedules.Schedule(eps + rho * alpha_bar.values, alpha_bar.lo, alpha_bar.hi, alpha_bar.coordinate)
+    if eps.values.shape != alpha_bar.values.shape or (eps.lo, eps.hi) != (alpha_bar.lo, alpha_bar.hi):
+        raise ValueError("eps_floor with eps and alpha_bar both scheduled needs the same number of coefficients")
+    return schedules.Schedule(eps.values + rho * alpha_bar.values, eps.lo, eps.hi, eps.coordinate)
+
+
+def knot_points(weights):
+    """Interior control points ``p_i = Σ_{j≤i} w_j / Σ w`` (``i = 0 … n−2``) of the segment weights ``w``."""
+    c = jnp.cumsum(weights)
+    return c[:-1] / c[-1]
+
+
+def to_reference(z, names, bounds, reference, q0, move_time: float | None = None):
+    """``reference``, or with ``move_time`` / ``move_knots[n]`` tuned, the shaped move ``q0 → q_d``.
+
+    ``move_time`` alone: the minimum-jerk move over it; with ``move_knots[n]``, the spline move
+    (its duration the tuned ``move_time``, or else the fixed ``move_time`` given here, default
+    :data:`MOVE_TIME_INIT`).
+    """
+    bases = {split(n)[0]: n for n in names}
+    if "move_time" not in bases and "move_knots" not in bases:
         return reference
     if reference.kind != "setpoint":
         raise ValueError(f"move_time shapes a set-point reference, not a {reference.kind!r} one")
-    return references.quintic(q0, reference.q_end, values(z, names, bounds)["move_time"], reference.lambda_d,
-                              reference.lambda_amplitude, reference.lambda_period)
+    vals = values(z, names, bounds)
+    duration = vals["move_time"] if "move_time" in bases else (MOVE_TIME_INIT if move_time is None else move_time)
+    extra = (reference.lambda_d, reference.lambda_amplitude, reference.lambda_period)
+    if "move_knots" in bases:
+        return references.spline(q0, reference.q_end, duration, knot_points(vals[bases["move_knots"]]), *extra)
+    return references.quintic(q0, reference.q_end, duration, *extra)
 
 
 def from_gains(gains: Gains, names, bounds, move_time: float | None = None):
-    """The ``z`` of ``gains`` (and of ``move_time``, default :data:`MOVE_TIME_INIT`)."""
+    """The ``z`` of ``gains`` (and of ``move_time``, default :data:`MOVE_TIME_INIT`).
+
+    A schedule ``name[n]`` starts at the gain's value everywhere (or at its coefficients if
+    ``gains`` holds a schedule of that size); ``move_knots[n]`` at equal weights.
+    """
     z = []
-    for n in names:
-        lo, hi = bounds[n]
-        v = float(getattr(gains, n)) if n in GAINS else float(MOVE_TIME_INIT if move_time is None else move_time)
-        s = (math.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo)) if _log_scale(n, lo) else (v - lo) / (hi - lo)
-        if not 0.0 < s < 1.0:
-            raise ValueError(f"initial {n}={v} lies outside its bounds ({lo}, {hi})")
-        z.append(math.log(s / (1.0 - s)))
+    for full in names:
+        n, k = split(full)
+        lo, hi = bounds[full]
+        if n in GAINS:
+            g = getattr(gains, n)
+            v = [float(x) for x in schedules.coefficients(g).reshape(-1)]
+            if k is not None and len(v) == 1:
+                v = v * k
+            if len(v) != (k or 1):
+                raise ValueError(f"initial {full}: the given gain has {len(v)} values, not {k or 1}")
+        elif n == "move_knots":
+            v = [math.sqrt(lo * hi)] * k
+        else:
+            v = [float(MOVE_TIME_INIT if move_time is None else move_time)]
+        for x in v:
+            s = (math.log(x) - math.log(lo)) / (math.log(hi) - math.log(lo)) if _log_scale(full, lo) else (x - lo) / (hi - lo)
+            if not 0.0 < s < 1.0:
+                raise ValueError(f"initial {full}={x} lies outside its bounds ({lo}, {hi})")
+            z.append(math.log(s / (1.0 - s)))
     return jnp.asarray(z)
