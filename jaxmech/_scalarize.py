@@ -67,6 +67,87 @@ def scalarize(fun):
     return wrapped
 
 
+def scalarize_vjp(fun, forward=None):
+    """``forward`` (default ``scalarize(fun)``) with a custom VJP: the scalarised ``jax.vjp`` of ``fun``.
+
+    For reverse mode through a long scan.  Differentiating the scalarised function directly saves
+    every scalar intermediate of each call as a residual and transposes the scalar graph as JAX
+    builds it; inside a scan (the RK4 stages, the steps) each residual becomes a stacked buffer
+    written and read by its own small kernel.  Here the residuals are the call's inputs alone
+    (a loop-invariant input such as the gains is not stacked), and the backward pass is one
+    scalarised function: the primal recomputed and transposed together, constants folded and
+    common subexpressions shared, which XLA fuses like the forward pass.  Only what is needed is
+    computed: outputs whose cotangent is symbolically zero (the loss does not read them) and
+    inputs that are not differentiated (the plant's parameters, the time) are left out of the
+    backward function.
+
+    The result supports reverse mode (``grad``, ``vjp``) and ``vmap`` but not forward mode
+    (``jvp``/``jacfwd``): JAX cannot push tangents through a ``custom_vjp``.
+    """
+    forward = forward or scalarize(fun)
+
+    @jax.custom_vjp
+    def f(*args):
+        return forward(*args)
+
+    primal = jax.custom_derivatives.CustomVJPPrimal
+
+    def fwd(*args):  # with symbolic_zeros, each leaf of args arrives as a CustomVJPPrimal(value, perturbed)
+        leaves, tree = jax.tree_util.tree_flatten(args, is_leaf=lambda x: isinstance(x, primal))
+        values = [a.value for a in leaves]
+        # which inputs are differentiated, kept static in the residuals' structure (None: not perturbed)
+        marks = [np.zeros((0,)) if a.perturbed else None for a in leaves]
+        args = jax.tree_util.tree_unflatten(tree, values)
+        return forward(*args), (args, tuple(marks))  # a plain tuple: None entries survive as structure
+
+    def bwd(res, ct):
+        args, marks = res
+        values, tree = jax.tree_util.tree_flatten(args)
+        flat = jax.tree_util.tree_leaves(ct, is_leaf=lambda x: isinstance(x, jax.custom_derivatives.SymbolicZero))
+        live = [not isinstance(c, jax.custom_derivatives.SymbolicZero) for c in flat]
+        wanted = [m is not None for m in marks]
+        fixed = [v for v, w in zip(values, wanted) if not w]
+
+        def pullback(varying, fixed, cts):
+            def picked(*var):  # fun of the perturbed inputs, to its outputs with a non-zero cotangent
+                it_var, it_fixed = iter(var), iter(fixed)
+                leaves = [next(it_var) if w else next(it_fixed) for w in wanted]
+                out = jax.tree_util.tree_leaves(fun(*jax.tree_util.tree_unflatten(tree, leaves)))
+                return [x for x, keep in zip(out, live) if keep]
+
+            return jax.vjp(picked, *varying)[1](cts)
+
+        varying = [v for v, w in zip(values, wanted) if w]
+        grads = iter(scalarize(pullback)(varying, fixed, [c for c, keep in zip(flat, live) if keep]))
+        cotangents = [next(grads) if w else None for w in wanted]  # None: a zero cotangent
+        return tuple(jax.tree_util.tree_unflatten(tree, cotangents))
+
+    f.defvjp(fwd, bwd, symbolic_zeros=True)
+    return f
+
+
+def split_leaves(tree):
+    """``(parts, rebuild)``: every array leaf of more than one element as a tuple of its elements.
+
+    For a function under :func:`scalarize_vjp` inside a loop: split once outside the loop, its
+    inputs' cotangents are scalars.  A vector input (a schedule's coefficients) otherwise has a
+    vector cotangent that XLA assembles in each iteration as one concatenate fusion, evaluating
+    the expression behind each element separately (measured: the backward pass of the slider-crank
+    with an 8-coefficient schedule 131 µs against 57 µs split, B = 16).  ``rebuild(parts)`` is
+    ``tree`` again (inside :func:`scalarize` the stacking is bookkeeping).
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    shapes = [np.shape(x) for x in leaves]
+    split = [len(sh) > 0 and math.prod(sh) > 1 for sh in shapes]
+    parts = tuple(tuple(jnp.unstack(jnp.reshape(x, (-1,)))) if s else x for x, s in zip(leaves, split))
+
+    def rebuild(parts):
+        leaves = [jnp.stack(p).reshape(sh) if s else p for p, sh, s in zip(parts, shapes, split)]
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+
+    return parts, rebuild
+
+
 # ---------------------------------------------------------------------------------------
 # Values: numpy object arrays of 0-d jax values (traced) or numpy scalars (known constants)
 # ---------------------------------------------------------------------------------------
@@ -386,7 +467,8 @@ _RULES = {
         eqn.params["start_indices"], eqn.params["limit_indices"], eqn.params["strides"] or [1] * x.ndim))],
     "concatenate": lambda eqn, *xs: np.concatenate(xs, axis=eqn.params["dimension"]),
     "stack": lambda eqn, *xs: np.stack(xs, axis=eqn.params["axis"]),
-    "unstack": lambda eqn, x: [np.take(x, i, axis=eqn.params["axis"]) for i in range(x.shape[eqn.params["axis"]])],
+    "unstack": lambda eqn, x: [np.take(x, [i], axis=eqn.params["axis"]).reshape(np.delete(x.shape, eqn.params["axis"]))
+                               for i in range(x.shape[eqn.params["axis"]])],  # 0-d object arrays, not bare elements
     "split": _split,
     "pad": _pad,
     "iota": _iota,

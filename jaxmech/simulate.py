@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg, _precision
-from ._scalarize import scalarize
+from ._scalarize import scalarize, scalarize_vjp, split_leaves
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
 from .integrators import INTEGRATORS
@@ -112,7 +112,19 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     # the right-hand side and the per-step check run 4 and 1 times a step: fused.  The observation
     # runs once per saved sample and has many outputs; fused it compiles twice as long and runs
     # slower (the toggle at B = 1: 111 against 45 µs a step with save_every = 1), so it stays as written.
-    rhs = maybe_fused(acceleration)
+    # reverse mode (checkpoint with fuse): the right-hand side and the observation get a scalarised VJP
+    # that saves only their inputs and recomputes the rest (_scalarize.scalarize_vjp), no per-step remat;
+    # the system's vector leaves are split into scalars once, outside the scan (_scalarize.split_leaves)
+    reverse = checkpoint and fuse
+    if reverse:
+        parts, rebuild = split_leaves(system)
+        rhs_parts = scalarize_vjp(lambda parts, t, q, qd: acceleration(rebuild(parts), t, q, qd))
+        obs_parts = scalarize_vjp(lambda parts, t, q, qd: observe(rebuild(parts), t, q, qd),
+                                  forward=lambda parts, t, q, qd: observe(rebuild(parts), t, q, qd))
+        rhs = lambda _, t, q, qd: rhs_parts(parts, t, q, qd)  # noqa: E731
+        observe_fn = lambda _, t, q, qd: obs_parts(parts, t, q, qd)  # noqa: E731
+    else:
+        rhs, observe_fn = maybe_fused(acceleration), observe
     placed = maybe_fused(placement)
 
     def one_step(carry, _):
@@ -130,18 +142,20 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
         status = jnp.where(status == Status.OK, new_status, status)
         return (q, qd, k + 1, status, t_status), None
 
-    step_fn = jax.checkpoint(one_step) if checkpoint else one_step
+    step_fn = jax.checkpoint(one_step) if checkpoint and not reverse else one_step
 
-    def save_block(carry, index):
+    def sample(carry):
         t = carry[2] * dt
         q, qd = carry[0], carry[1]
-        obs = observe(system, t, q, qd)
-        advance = lambda c: jax.lax.scan(step_fn, c, None, length=save_every)[0]  # noqa: E731
-        carry = jax.lax.cond(index < n_save - 1, advance, lambda c: c, carry)
-        return carry, dict(t=t, q=q, qd=qd, **obs._asdict())
+        return dict(t=t, q=q, qd=qd, **observe_fn(system, t, q, qd)._asdict())
+
+    def save_block(carry, _):
+        # observe the state at the start of the block, then advance it (no lax.cond: the last sample is taken after the scan)
+        return jax.lax.scan(step_fn, carry, None, length=save_every)[0], sample(carry)
 
     init = (q0, qd0, jnp.zeros((), dtype), jnp.asarray(Status.OK, jnp.int32), jnp.asarray(jnp.inf, dtype))
-    final, out = jax.lax.scan(save_block, init, jnp.arange(n_save))
+    final, out = jax.lax.scan(save_block, init, None, length=n_save - 1)
+    out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), out, sample(final))
     return out, final[3], final[4]
 
 
@@ -264,8 +278,12 @@ def simulate(
         regressor: ``"reference"`` (Slotine–Li, default) or ``"desired"`` (Eq. 37).
         switching: ``"sat"`` (default), ``"tanh"``, ``"softsat"`` or ``"sign"``.
         integrator: ``"rk4"`` (default), ``"euler"``, ``"semi_implicit_euler"``, ``"heun"``.
-        checkpoint: rematerialise each step under reverse-mode differentiation
-            (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
+        checkpoint: for reverse-mode differentiation (``grad``) over long runs: memory O(steps) of
+            states only.  With ``fuse`` the right-hand side and the observation save only their
+            inputs and their backward pass is one scalarised VJP that recomputes the rest
+            (``jaxmech._scalarize.scalarize_vjp``); such a rollout supports reverse mode but not
+            forward mode (``jacfwd``: take ``checkpoint=False``).  Without ``fuse``, each step is
+            rematerialised (``jax.checkpoint``).
         fuse: evaluate the right-hand side unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`),
             which XLA fuses and vectorises over a batch; ``False`` runs the array code as written.
             Same values to round-off.

@@ -141,9 +141,11 @@ def test_vector_parameterisations_round_trip_and_respect_bounds():
         assert np.all(np.asarray(g.Lambda.values) >= 1.0) and np.all(np.asarray(g.Lambda.values) <= 20.0)
         p = np.asarray(gp.to_reference(z, names, b, REF, jnp.array([LO])).points)
         assert np.all(np.diff(p) >= 0) and 0 <= p.min() and p.max() <= 1
-    # the floor on ε/ᾱ adds ρ ᾱ coefficient by coefficient
+    # the floor on ε/ᾱ raises ε to ρ ᾱ coefficient by coefficient, and leaves a wider layer as it is
     g = gp.to_gains(z0, names, b, jm.Gains(alpha_bar=2.0), domain=(LO, HI), eps_floor=0.1)
-    np.testing.assert_allclose(g.eps.values, 0.05 + 0.2, rtol=1e-12)
+    np.testing.assert_allclose(g.eps.values, 0.2, rtol=1e-12)
+    g = gp.to_gains(z0, names, b, jm.Gains(alpha_bar=2.0), domain=(LO, HI), eps_floor=0.01)
+    np.testing.assert_allclose(g.eps.values, 0.05, rtol=1e-12)
     with pytest.raises(ValueError, match="domain"):
         gp.to_gains(z0, names, b, jm.Gains())
     for bad, msg in ((("Lambda[3]",), "at least 4"), (("Lambda", "Lambda[5]"), "named twice"), (("move_knots",), "unknown"),

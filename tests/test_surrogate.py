@@ -85,9 +85,11 @@ def test_surrogate_loss_uses_its_law_floor_and_widening():
     rho = 0.1
     floored, _ = make_loss(MECH, obj, ref, names, b, jm.Gains(), draws, surrogate=Surrogate(eps_floor=rho), **kw)
     plain, _ = make_loss(MECH, obj, ref, names, b, jm.Gains(), draws, **kw)
-    # the floor is ε + ρ ᾱ: the same loss as the plain law at that ε
-    z_same = gp.from_gains(jm.Gains(Lambda=6.0, eps=0.02 + rho * 1.5, alpha_bar=1.5), names, b)
+    # the floor is max(ε, ρ ᾱ): the same loss as the plain law at that ε, and none above it
+    z_same = gp.from_gains(jm.Gains(Lambda=6.0, eps=rho * 1.5, alpha_bar=1.5), names, b)
     np.testing.assert_allclose(floored(z), plain(z_same), rtol=1e-12)
+    z_above = gp.from_gains(jm.Gains(Lambda=6.0, eps=0.2, alpha_bar=1.5), names, b)
+    np.testing.assert_allclose(floored(z_above), plain(z_above), rtol=1e-14)
     widened = float(plain(z, jnp.asarray(3.0)))
     z_wide = gp.from_gains(jm.Gains(Lambda=6.0, eps=0.06, alpha_bar=1.5), names, b)
     np.testing.assert_allclose(widened, plain(z_wide), rtol=1e-12)
@@ -98,3 +100,23 @@ def test_surrogate_loss_uses_its_law_floor_and_widening():
     static, _ = make_loss(MECH, obj, ref, names, b, jm.Gains(), draws,
                           surrogate=Surrogate(eps_floor=float(reference_floor(MECH, ref, 1e-3))), **kw)
     np.testing.assert_allclose(dyn(z), static(z), rtol=1e-12)
+
+
+def test_history_records_whether_each_step_fell_along_the_gradient():
+    """fell, agreement and fell_fraction read back from the losses and gradients the history holds."""
+    from tuning import tune
+
+    seen = []
+    obj = Objective(weights={"itse": 1.0, "effort": 1e-3})
+    res = tune(MECH, obj, jm.setpoint(5.76, 15.0), names=("Lambda", "eps"), init=jm.Gains(eps=0.5), steps=4,
+               t_final=0.3, dt=1e-3, progress=seen.append)
+    h = res.history
+    assert "fell" not in h[0] and all("fell" in x for x in h[1:])
+    for prev, cur in zip(h, h[1:]):
+        assert cur["fell"] == (cur["loss"] < prev["loss"])
+        np.testing.assert_allclose(cur["agreement"], (cur["loss"] - prev["loss"]) / prev["predicted"], rtol=1e-12)
+    fell = [x["fell"] for x in h[1:]]
+    assert h[-1]["fell_fraction"] == pytest.approx(sum(fell) / len(fell))
+    assert [r["step"] for r in seen] == [0, 1, 2, 3] and seen[-1]["fell_fraction"] == h[-1]["fell_fraction"]
+    # a smooth, wide layer: the first-order prediction holds at Adam's step (agreement near 1)
+    assert all(0.5 < x["agreement"] < 1.5 for x in h[1:])

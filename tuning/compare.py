@@ -98,10 +98,16 @@ def random_search(f, n: int, evaluations: int, seed: int = 0, per_eval: int = 1,
     while rec.room():
         k = min(chunk if f_batch is not None else 1, (budget - rec.rollouts) // per_eval)
         Z = rng.uniform(-4.0, 4.0, (k, n))
-        values = np.asarray(f_batch(Z)) if f_batch is not None else [f(Z[0])]
+        values = _padded(f_batch, Z, chunk) if f_batch is not None else [f(Z[0])]
         for z, v in zip(Z, values):
             rec.record(z, v)
     return rec.run
+
+
+def _padded(f_batch, Z, size):
+    """``f_batch`` of the rows of ``Z``, called on ``size`` rows (the last repeated): one compiled batch size."""
+    pad = np.concatenate([Z, np.repeat(Z[-1:], size - len(Z), axis=0)]) if len(Z) < size else Z
+    return np.asarray(f_batch(pad))[: len(Z)]
 
 
 def _scipy(method, f, z0, budget, per_eval, options):
@@ -150,7 +156,7 @@ def cma_es(f_batch, z0, evaluations: int, per_eval: int = 1, sigma0: float = 0.3
             Z = np.asarray(es.ask())
             k = min(len(Z), (budget - rec.rollouts) // per_eval)
             if k < len(Z):  # the last, partial population: evaluated and logged, not told
-                for z, v in zip(Z[:k], np.asarray(f_batch(Z[:k]))):
+                for z, v in zip(Z[:k], _padded(f_batch, Z[:k], len(Z))):
                     rec.record(z, v)
                 break
             values = [rec.record(z, v) for z, v in zip(Z, np.asarray(f_batch(Z)))]

@@ -59,7 +59,7 @@ class TuneResult:
     best_step: int | None = None
     mode: str = "forward"  # how the gradients were taken: "forward" or "reverse"
     reference: object = None  # the reference the tuned gains go with (the given one unless move_time was tuned)
-    eps_floor: float | None = None  # ρ: the tuned ε includes ρ ᾱ (None: no floor)
+    eps_floor: float | None = None  # ρ: the tuned ε is at least ρ ᾱ (None: no floor)
 
 
 def training_plants(mech, spread, n, seed) -> dict:

@@ -24,7 +24,8 @@ Many values (``name[n]``, ``n`` tuned numbers each):
   matter (one flat direction); tuning starts from equal weights.
 
 ``eps_floor = ρ`` (optional, :func:`to_gains`) bounds the boundary layer below by what the
-step resolves: the law gets ``ε + ρ ᾱ`` (pointwise for schedules), so ``ε/ᾱ ≥ ρ``
+step resolves: the law gets ``max(ε, ρ ᾱ)`` (coefficient by coefficient for schedules, which
+bounds them pointwise: they share the B-spline basis), so ``ε/ᾱ ≥ ρ``; a gain above the floor is unchanged
 (:func:`tuning.surrogate.layer_floor` computes ``ρ`` from ``dt``).
 """
 
@@ -117,7 +118,7 @@ def to_gains(z, names, bounds, base: Gains, domain=None, eps_floor=None) -> Gain
     """The :class:`jaxmech.Gains` at ``z``: ``base``'s, with the tuned ones replaced.
 
     ``domain = (q0, q_d)`` is the crank-angle range of the schedules (needed for ``name[n]``);
-    ``eps_floor = ρ`` adds ``ρ ᾱ`` to ``ε`` (see the module docstring).
+    ``eps_floor = ρ`` raises ``ε`` to at least ``ρ ᾱ`` (see the module docstring).
     """
     gains = {k: getattr(base, k) for k in GAIN_NAMES}
     for full, v in values(z, names, bounds).items():
@@ -137,17 +138,17 @@ def to_gains(z, names, bounds, base: Gains, domain=None, eps_floor=None) -> Gain
 
 
 def _add_floor(eps, alpha_bar, rho):
-    """``ε + ρ ᾱ`` for constants and schedules (schedules add coefficient by coefficient)."""
+    """``max(ε, ρ ᾱ)`` for constants and schedules (schedules coefficient by coefficient)."""
     e_s, a_s = schedules.is_schedule(eps), schedules.is_schedule(alpha_bar)
     if not e_s and not a_s:
-        return eps + rho * alpha_bar
+        return jnp.maximum(eps, rho * alpha_bar)
     if e_s and not a_s:
-        return schedules.Schedule(eps.values + rho * alpha_bar, eps.lo, eps.hi, eps.coordinate)
+        return schedules.Schedule(jnp.maximum(eps.values, rho * alpha_bar), eps.lo, eps.hi, eps.coordinate)
     if a_s and not e_s:
-        return schedules.Schedule(eps + rho * alpha_bar.values, alpha_bar.lo, alpha_bar.hi, alpha_bar.coordinate)
+        return schedules.Schedule(jnp.maximum(eps, rho * alpha_bar.values), alpha_bar.lo, alpha_bar.hi, alpha_bar.coordinate)
     if eps.values.shape != alpha_bar.values.shape or (eps.lo, eps.hi) != (alpha_bar.lo, alpha_bar.hi):
         raise ValueError("eps_floor with eps and alpha_bar both scheduled needs the same number of coefficients")
-    return schedules.Schedule(eps.values + rho * alpha_bar.values, eps.lo, eps.hi, eps.coordinate)
+    return schedules.Schedule(jnp.maximum(eps.values, rho * alpha_bar.values), eps.lo, eps.hi, eps.coordinate)
 
 
 def knot_points(weights):

@@ -12,7 +12,7 @@ gains below any usable step, and its exact gradient (up to 1e18 measured) descri
 roughness.  A :class:`Surrogate` says how the law is changed *during tuning* only:
 
 * ``switching``: ``"tanh"`` (smooth) instead of the user's ``"sat"``;
-* ``eps_floor = ρ``: the law uses ``ε + ρ ᾱ`` so that ``ε/ᾱ ≥ ρ``; :func:`layer_floor`
+* ``eps_floor = ρ``: the law uses ``max(ε, ρ ᾱ)`` so that ``ε/ᾱ ≥ ρ``; :func:`layer_floor`
   computes the ``ρ`` at which ``r_sw dt ≤ κ`` along a trajectory (``κ = 1``: the layer's
   dynamics resolved by the step, not merely stable);
 * ``floor_reference``: the floor follows the reference being tuned, ``ρ(z)`` =

@@ -207,7 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--tune", default=None,
                     help="values to tune, from Lambda,K,eps,alpha_bar,move_time (default Lambda,K,eps; with --robust also "
                          "alpha_bar, the switching amplitude that fights friction). move_time [s] turns the step to θ_d "
-                         "into a minimum-jerk move of that duration (a reference prefilter; written to reference.json)")
+                         "into a minimum-jerk move of that duration (a reference prefilter; written to reference.json). "
+                         "Many values: Lambda[n], K[n], eps[n], alpha_bar[n] schedule the gain over the crank angle (a cubic "
+                         "B-spline with n >= 4 coefficients over the move); move_knots[n] shapes the move by n segment weights "
+                         "(a spline reference over move_time). Quote the list in a shell: --tune 'Lambda[8],alpha_bar[8]'")
     tu.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
     tu.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam",
                     help="adam: Adam after gradient clipping (--lr, --clip); lbfgs: optax L-BFGS with a backtracking line "
@@ -522,11 +525,12 @@ def _cmd_tune(args) -> int:
     after = simulate(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every)
     write_json(out / "gains.json", gains)
     written = [out / "gains.json"]
-    if "move_time" in names:  # the tuned gains go with a shaped reference
+    if result.reference.kind != ref.kind:  # the tuned gains go with a shaped reference (move_time, move_knots[n])
         r = result.reference
         write_json(out / "reference.json", {"kind": r.kind, "q_start": np.asarray(r.q_start).tolist(),
                                             "q_end": np.asarray(r.q_end).tolist(), "duration": float(r.duration),
-                                            "lambda_d": np.asarray(r.lambda_d).tolist()})
+                                            "lambda_d": np.asarray(r.lambda_d).tolist(),
+                                            **({"points": np.asarray(r.points).tolist()} if r.kind == "spline" else {})})
         written.append(out / "reference.json")
     comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare else None
     written += [out / "history.json", out / "tuned.png", out / "loss.png"]
@@ -545,8 +549,10 @@ def _cmd_tune(args) -> int:
                  [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": paper.LAMBDA_D})
     loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
-    move = f", move_time={float(result.reference.duration):.4g} s" if "move_time" in names else ""
-    print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v:.4g}' for k, v in gains.items())}{move}")
+    move = f", move_time={float(result.reference.duration):.4g} s" if result.reference.kind != ref.kind else ""
+    shown = {k: (f"{v:.4g}" if isinstance(v, float) else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]")
+             for k, v in gains.items()}
+    print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v}' for k, v in shown.items())}{move}")
     print(f"settling (2 %): {b['settling_time_2pct']:.3f} → {a['settling_time_2pct']:.3f} s; overshoot "
           f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m")
     if heldout is not None:
@@ -565,7 +571,7 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     """Random search and Nelder–Mead with the gradient run's budget; a loss-against-rollouts figure."""
     import jax
 
-    from tuning import compare, make_loss, training_plants
+    from tuning import DEFAULT_SURROGATE, compare, make_loss, training_plants
     from tuning import params as gainparams
 
     from .plotting import loss_figure
@@ -574,7 +580,8 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     draws = training_plants(mech, spread, args.batch if spread is not None else 1, 0)
     per_eval = int(draws["mu"].shape[0])
     loss, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
-                        risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None)
+                        risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None,
+                        surrogate=DEFAULT_SURROGATE)  # the loss tune() descended
     f = jax.jit(loss)
     budget_gradient = result.history[-1]["rollouts"] if result.history else per_eval
     budget = args.compare_budget or budget_gradient
@@ -583,8 +590,8 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     z0 = gainparams.from_gains(result.initial, names, bounds, result.history[0]["gains"].get("move_time") if result.history else None)
     label = f"gradient ({'L-BFGS' if args.optimizer == 'lbfgs' else 'Adam'}, {result.mode} mode)"
     runs = {label: [(h["rollouts"], min(x["loss"] for x in result.history[: k + 1])) for k, h in enumerate(result.history)],
-            "random search": compare.random_search(f, len(names), evaluations, per_eval=per_eval),
-            "Nelder-Mead": compare.nelder_mead(f, z0, evaluations, per_eval=per_eval)}
+            "random search": list(compare.random_search(f, gainparams.total_size(names), evaluations, per_eval=per_eval)),
+            "Nelder-Mead": list(compare.nelder_mead(f, z0, evaluations, per_eval=per_eval))}
     loss_figure(out / "loss_vs_rollouts.png", result.history, f"{mech.name}: equal budget in rollouts", runs)
     best = {k: v[-1][1] for k, v in runs.items()}
     print(f"best loss (gradient {budget_gradient} rollouts, gradient-free {budget} each): " + ", ".join(f"{k} {v:.4g}" for k, v in best.items()))

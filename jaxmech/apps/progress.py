@@ -29,7 +29,16 @@ class ProgressBar:
 def print_tuning_step(record: dict, stream=None) -> None:
     """One line per optimiser step of :func:`tuning.tune` (its ``progress`` callback)."""
     dropped = record.get("dropped", 0)
+    fell = record.get("fell_fraction")
     print(f"step {record['step'] + 1:4d}/{record['steps']}  loss {record['loss']:.6g}  |grad| {record['grad_norm']:.3g}  "
           f"{record['rollouts_per_s']:.0f} rollouts/s  "
+          + (f"fell along -g {100 * fell:.0f} %  " if fell is not None else "")
           + (f"({dropped} plants' gradients non-finite, dropped)  " if dropped else "")
-          + " ".join(f"{n}={v:.4g}" for n, v in record["gains"].items()), file=stream or sys.stderr, flush=True)
+          + " ".join(_value(n, v) for n, v in record["gains"].items()), file=stream or sys.stderr, flush=True)
+
+
+def _value(name, value) -> str:
+    """``name=1.234`` for a number, ``name=[lo…hi]`` for a schedule's or a shape's values."""
+    if isinstance(value, list):
+        return f"{name}=[{min(value):.3g}…{max(value):.3g}]"
+    return f"{name}={value:.4g}"
