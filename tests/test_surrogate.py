@@ -50,12 +50,12 @@ def test_reference_floor_bounds_the_layer_rate_and_follows_the_move():
     assert rho_fast > 4.0 * rho_slow  # (LᵀY1)² grows like 1/T⁴ with the move's accelerations
     # ε = ρ ᾱ keeps r_sw dt ≤ κ along a run that tracks the move (with margin for the tracking error)
     gains = jm.Gains(Lambda=8.0, K=20.0, eps=rho_fast * 2.0, alpha_bar=2.0)
-    assert max_layer_rate(MECH, gains, fast, 4.712, dt, 1.0) <= 1.0
+    assert max_layer_rate(MECH, gains, fast, 4.712, dt, 0.6) <= 1.0
     # a ten times thinner layer is past RK4's limit somewhere on the same move
     thin = jm.Gains(Lambda=8.0, K=20.0, eps=rho_fast * 0.2, alpha_bar=2.0)
-    assert max_layer_rate(MECH, thin, fast, 4.712, dt, 1.0) > RK4_LIMIT
+    assert max_layer_rate(MECH, thin, fast, 4.712, dt, 0.6) > RK4_LIMIT
     # and the trajectory-based floor agrees with it within the p-norm's slack
-    on_run = layer_floor(MECH, gains, fast, 4.712, dt, 1.0)
+    on_run = layer_floor(MECH, gains, fast, 4.712, dt, 0.6)
     assert 0.7 * rho_fast < on_run < 1.1 * rho_fast
     # differentiable in the move time
     d = jax.grad(lambda T: reference_floor(MECH, jm.quintic(4.712, 5.76, T, 15.0), dt))(0.3)
