@@ -569,7 +569,8 @@ _RULES = {
         eqn.params["start_indices"], eqn.params["limit_indices"], eqn.params["strides"] or [1] * x.ndim))],
     "concatenate": lambda eqn, *xs: np.concatenate(xs, axis=eqn.params["dimension"]),
     "stack": lambda eqn, *xs: np.stack(xs, axis=eqn.params["axis"]),
-    "unstack": lambda eqn, x: [np.take(x, i, axis=eqn.params["axis"]) for i in range(x.shape[eqn.params["axis"]])],
+    "unstack": lambda eqn, x: [np.take(x, [i], axis=eqn.params["axis"]).reshape(np.delete(x.shape, eqn.params["axis"]))
+                               for i in range(x.shape[eqn.params["axis"]])],  # 0-d object arrays, not bare elements
     "split": _split,
     "pad": _pad,
     "iota": _iota,

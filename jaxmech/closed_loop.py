@@ -33,13 +33,14 @@ import jax
 import jax.numpy as jnp
 
 from . import _linalg
-from .control import REGRESSORS, Gains, as_matrix, control, sliding_surface, switch
+from .control import REGRESSORS, Gains, as_matrix, control, switch
 from .dynamics import _rows, applied_force, friction_loop, solve_loads
 from .kinematics import ManifoldKinematics, manifold_kinematics, slider_positions
 from .lean import Force, PlantResponse, body_sums, force, quadratic
 from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference, evaluate
+from .schedule import value_and_rate, value_at
 from .terms import accelerations, model_terms
 
 DERIVATIONS = ("lean", "array")
@@ -57,7 +58,7 @@ class ClosedLoop:
         gains, reference: the law's gains and the desired motion and multiplier.
         loads: known slider forces (compensated) and friction (a disturbance), or ``None``.
         regressor: ``"reference"`` (Slotine–Li) or ``"desired"`` (Eq. 37); static.
-        switching: ``"sat"``, ``"tanh"`` or ``"sign"``; static.
+        switching: ``"sat"``, ``"tanh"``, ``"softsat"`` or ``"sign"``; static.
         shared_kinematics: the controller's model has the plant's kinematic parameters (it may differ in
             masses, inertias and ``g``), so the two share their kinematics; static.  Set it only where
             :func:`~jaxmech.kinematics.same_kinematics` says so (``simulate`` does); ``False`` is always right.
@@ -145,11 +146,14 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
 
     # the control law (Eq. 15) on the controller's model
     q_d, qd_d, qdd_d, lam_d = evaluate(system.reference, t)
-    Lam = as_matrix(gains.Lambda, k, dtype)
+    Lam_value, Lam_rate = value_and_rate(gains.Lambda, q, qd)  # Λ and dΛ/dt (None for a constant Λ)
+    Lam = as_matrix(Lam_value, k, dtype)
     e, e_dot = q - q_d, qd - qd_d
-    s1 = sliding_surface(gains, e, e_dot)
+    s1 = e_dot + Lam @ e
     if system.regressor == "reference":
         v, a = qd_d - Lam @ e, qdd_d - Lam @ e_dot
+        if Lam_rate is not None:  # q̈_r, the exact derivative of q̇_r = q̇_d − Λ(q) e
+            a = a - Lam_rate * e
     elif system.regressor == "desired":
         v, a = qd_d, qdd_d
     else:
@@ -161,7 +165,7 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
     else:
         LtY1 = kin_c.L.T @ Y1
     sigma = s1 @ LtY1
-    phi = -gains.alpha_bar * switch(system.switching, sigma / gains.eps)
+    phi = -value_at(gains.alpha_bar, q) * switch(system.switching, sigma / value_at(gains.eps, q))
     U_m = Y1 * phi - kin_c.L @ s1
     known_load = loads is not None and bool(ns)
     if known_load:
@@ -174,7 +178,7 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
         G0 = force(kin, U_m + kin.slider_J.T @ load if known_load else U_m)  # and the load on the plant
 
     # the force-feedback loop λ_c = λ_d − K(λ − λ_d) and the friction loop (as dynamics.solve_loads)
-    K = as_matrix(gains.K, m, dtype)
+    K = as_matrix(value_at(gains.K, q), m, dtype)
     eye_m = jnp.eye(m, dtype=dtype)
     lam_d_m = jnp.broadcast_to(lam_d, (m,)).astype(dtype)
     Phi_c = kin_c.Phi_Q
