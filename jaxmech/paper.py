@@ -45,6 +45,11 @@ DT = {"slider_crank": 1e-3, "quick_return": 2e-6, "toggle": 1e-4}
 The quick-return's boundary layer at ε = 0.05 has a mode of up to 1.35e6 1/s on its move: RK4 is stable
 there only below 2.06e-6 s (``jaxmech.stability``); at 1e-4 s it was 1.5e-3 rad off."""
 
+THIN_LAYER_DT = 2e-4
+"""RK4 step of the thin-layer slider-crank case [s]: at ε = 0.005 its layer's mode (3.2e3 1/s) needs
+dt ≤ 0.88 ms, so the mechanism's 1 ms is beyond RK4's stability limit (the step check flags it); at 2e-4 s
+θ(t) is within 2e-9 rad of RK4 at 2e-5 s."""
+
 ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 2e-6, "toggle": 2e-4}
 """RK4 step of the robustness and tuning runs [s]: the largest the step check accepts on the drawn plants."""
 
@@ -74,10 +79,12 @@ class Case:
     mechanism: str
     eps: float
     friction: bool = False
+    step: float | None = None
+    """RK4 step [s] where the case needs a smaller one than its mechanism's :data:`DT`."""
 
     @property
     def dt(self) -> float:
-        return DT[self.mechanism]
+        return DT[self.mechanism] if self.step is None else self.step
 
     @property
     def gains(self) -> Gains:
@@ -93,7 +100,7 @@ class Case:
 
 CASES = (
     Case("slider_crank", "slider_crank", GAINS.eps),
-    Case("slider_crank_thin_layer", "slider_crank", EPS_THIN),
+    Case("slider_crank_thin_layer", "slider_crank", EPS_THIN, step=THIN_LAYER_DT),
     Case("quick_return", "quick_return", GAINS.eps),
     Case("toggle", "toggle", GAINS.eps),
     Case("toggle_friction", "toggle", GAINS.eps, friction=True),

@@ -322,7 +322,9 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
                 rb = (row["robust"]["settling_time_2pct_final"]["p95"], row["robust"]["peak_torque"]["p95"])
             else:
                 rb = None
-            rb_text = ("—", "—") if rb is None else (f"{rb[0]:.3f}", f"{rb[1]:.4g}")
+            # p95 is None where every draw failed (e.g. each flagged unstable at this step): say so
+            rb_text = ("—", "—") if rb is None else tuple("all failed" if v is None else format(v, spec)
+                                                          for v, spec in zip(rb, (".3f", ".4g")))
             lines.append(f"| {name} ({label}) | {g['Lambda']:.4g}, {g['K']:.4g}, {g['eps']:.4g}, {g['alpha_bar']:.4g} | "
                          f"{settle(m['settling_time_2pct'])} | {100 * m['overshoot']:.2f} | {m['peak_torque']:.4g} | "
                          f"{m['force_error_final']:.3g} | {rb_text[0]} | {rb_text[1]} | "
