@@ -27,7 +27,7 @@ from .model import Body, Geometry, Mechanism
 from .montecarlo import MonteCarloResult, Spread, monte_carlo
 from .reference import Reference, periodic, quintic, setpoint
 from .schedule import Schedule
-from .simulate import MAX_STEPS, Trajectory, save_stride, simulate, suggested_dt
+from .simulate import MAX_STEPS, Trajectory, batch_compiler_options, save_stride, simulate, suggested_dt
 from .status import Status
 from .terms import (
     christoffel,
@@ -44,7 +44,8 @@ from .terms import (
 __all__ = [
     "Body", "ClosedLoop", "GAIN_NAMES", "GEOMETRIES", "Gains", "Geometry", "Loads", "MAX_STEPS", "Mechanism",
     "MonteCarloResult", "PAPER_MECHANISMS", "Reference", "Schedule", "Spread", "Status", "Trajectory", "acceleration",
-    "applied_force", "check_assembly", "christoffel", "constraint", "constraint_forces", "constraint_jacobian",
+    "applied_force", "batch_compiler_options", "check_assembly", "christoffel", "constraint", "constraint_forces",
+    "constraint_jacobian",
     "control", "coriolis_matrix", "energy", "forward_dynamics", "full_coordinates", "gravity_vector", "integrators",
     "is_singular", "kinematics", "kinetic_energy", "loads", "mass_matrix", "mechanism", "metrics", "model_terms",
     "monte_carlo", "multipliers", "newton_dependent", "normal_forces", "observe", "paper", "periodic",

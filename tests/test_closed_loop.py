@@ -186,7 +186,7 @@ def test_simulate_runs_the_lean_loop_and_shares_kinematics_only_when_safe():
     for controller in (None, plant.with_params(m2=1.2 * plant.params["m2"]), plant.with_params(l=1.01 * plant.params["l"])):
         traj = jm.simulate(plant, GAINS, ref, t_final=0.3, dt=1e-3, controller=controller, loads=loads, save_every=30)
         system = closed_loop.ClosedLoop(plant, controller, GAINS, ref, loads, derivation="array")
-        out, status, _ = _rollout(system, jnp.asarray(plant.geometry.q0, float), jnp.zeros(1), jnp.asarray(1e-3),
+        out, status, *_ = _rollout(system, jnp.asarray(plant.geometry.q0, float), jnp.zeros(1), jnp.asarray(1e-3),
                                   integrator="rk4", n_save=11, save_every=30, checkpoint=False, fuse=False)
         assert int(status) == int(traj.status) == 0
         for f in ("q", "qd", *FIELDS):
