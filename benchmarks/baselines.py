@@ -81,6 +81,21 @@ def scipy_loop(theta0, theta_d, Lam, eps, m2, t_final, rtol=1e-8, atol=1e-10):
     return np.array(out)
 
 
+def sharded(f, devices, compiler_options=None):
+    """``(jit(f) sharded over devices on its leading axis, the input sharding)``: ``shard_map`` over 2+ devices."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as Spec
+
+    if len(devices) > 1:
+        mesh = Mesh(np.array(devices), ("b",))
+        f = jax.shard_map(f, mesh=mesh, in_specs=Spec("b"), out_specs=Spec("b"), check_vma=False)
+        sharding = NamedSharding(mesh, Spec("b"))
+    else:
+        sharding = jax.sharding.SingleDeviceSharding(devices[0])
+    return jax.jit(f, compiler_options=compiler_options), sharding
+
+
 def jax_closed_form(devices, t_final, dt, theta0=4.712, theta_d=5.76, Lam=5.0, eps=0.05, vector_width=512, dtype=None):
     """The same closed loop in JAX, compiled the fastest way found: a batch of rod masses ``m2 -> θ(t_final)``.
 
@@ -91,8 +106,6 @@ def jax_closed_form(devices, t_final, dt, theta0=4.712, theta_d=5.76, Lam=5.0, e
     """
     import jax
     import jax.numpy as jnp
-    from jax.sharding import Mesh
-    from jax.sharding import PartitionSpec as Spec
 
     from jaxmech import trig
 
@@ -121,9 +134,5 @@ def jax_closed_form(devices, t_final, dt, theta0=4.712, theta_d=5.76, Lam=5.0, e
         x0 = (jnp.asarray(theta0, dtype), jnp.zeros((), dtype))
         return jax.lax.scan(step, x0, None, length=steps)[0][0]
 
-    f = jax.vmap(one)
-    if len(devices) > 1:
-        f = jax.shard_map(f, mesh=Mesh(np.array(devices), ("b",)), in_specs=Spec("b"), out_specs=Spec("b"),
-                          check_vma=False)
     options = {"xla_cpu_prefer_vector_width": vector_width} if vector_width else None
-    return jax.jit(f, compiler_options=options)
+    return sharded(jax.vmap(one), devices, options)[0]

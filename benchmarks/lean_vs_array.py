@@ -53,16 +53,6 @@ GROUPS = {"sc1024": ("slider_crank", 1024, 2), "sc16384": ("slider_crank", 16384
           "tg1024": ("toggle", 1024, 2), "sc1": ("slider_crank", 1, 1)}
 
 
-def _sharded(f, devices, compiler_options):
-    if len(devices) > 1:
-        mesh = Mesh(np.array(devices), ("b",))
-        f = jax.shard_map(f, mesh=mesh, in_specs=P("b"), out_specs=P("b"), check_vma=False)
-        sharding = NamedSharding(mesh, P("b"))
-    else:
-        sharding = jax.sharding.SingleDeviceSharding(devices[0])
-    return jax.jit(f, compiler_options=compiler_options), sharding
-
-
 def runner(name, B, steps, devices, variant, compiler_options=None):
     """``fn()``: θ after ``steps`` steps for B masses (``variant``: "lean", "array" or "base")."""
     pkg = importlib.import_module("jaxmech_base" if variant == "base" else "jaxmech")
@@ -82,7 +72,7 @@ def runner(name, B, steps, devices, variant, compiler_options=None):
             return out["q"][-1, 0]
         return pkg.simulate(plant, gains, ref, q0, jnp.zeros(1), steps * dt, dt, save_every=steps).q[-1, 0]
 
-    f, sharding = _sharded(jax.vmap(one), devices, compiler_options)
+    f, sharding = baselines.sharded(jax.vmap(one), devices, compiler_options)
     masses = jax.device_put(jnp.asarray(np.linspace(0.8, 1.2, B) * float(mech.params[MASS[name]])), sharding)
     return lambda: f(masses)
 

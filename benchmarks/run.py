@@ -35,8 +35,6 @@ jax.config.update("jax_num_cpu_devices", 2)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
-from jax.sharding import Mesh, NamedSharding  # noqa: E402
-from jax.sharding import PartitionSpec as P  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import baselines  # noqa: E402
@@ -107,14 +105,8 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller
                          save_every=steps, controller=nominal if nominal_controller else None, **options)
         return tr.q[-1, 0]
 
-    f = jax.vmap(one)
-    if len(devices) > 1:
-        mesh = Mesh(np.array(devices), ("b",))
-        f = jax.shard_map(f, mesh=mesh, in_specs=P("b"), out_specs=P("b"), check_vma=False)
-        sharding = NamedSharding(mesh, P("b"))
-    else:
-        sharding = jax.sharding.SingleDeviceSharding(devices[0])
-    f = jax.jit(f, compiler_options=simulation.batch_compiler_options())  # as monte_carlo compiles its batches
+    # compiled as monte_carlo compiles its batches
+    f, sharding = baselines.sharded(jax.vmap(one), devices, simulation.batch_compiler_options())
 
     def make(B):
         masses = jax.device_put(jnp.asarray(spread_masses(mech, B), dtype), sharding)
