@@ -435,7 +435,7 @@ def environment():
     except OSError:
         pass
     try:
-        load = os.getloadavg()[0]
+        load = round(os.getloadavg()[0], 2)
     except OSError:
         load = None
     return {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__,
