@@ -83,14 +83,16 @@ def reference_loop(name, plant=None, controller=None, load=None, friction=True):
 
 
 @functools.lru_cache(maxsize=None)
-def engine_run(name):
+def engine_run(name, dt=None, save_every=None, step_check=False):
+    """The engine's run of a case (at the case's dt, or at ``dt`` saving every ``save_every`` steps)."""
     case, (p, c) = CASES[name], models(name)
     nominal = jm.mechanism(name)
     plant = nominal.with_params(**p)
     controller = nominal.with_params(**c)
     traj = run_engine(plant, controller, jm.Gains(**GAINS), jm.setpoint(nominal.geometry.q_target[0], LAMBDA_D),
-                      [nominal.geometry.q0[0]], [case["qd0"]], case["t_final"], case["dt"],
-                      jm.Loads(slider_force=jnp.asarray(case["load"], float), **FRICTION), case["save_every"])
+                      [nominal.geometry.q0[0]], [case["qd0"]], case["t_final"], dt or case["dt"],
+                      jm.Loads(slider_force=jnp.asarray(case["load"], float), **FRICTION),
+                      save_every or case["save_every"], step_check=step_check)
     assert traj.status_message() == "ok"
     return traj
 
@@ -173,9 +175,22 @@ def test_engine_is_the_reference_discrete_map(name):
 ])
 def test_engine_reaches_the_closed_loop(name):
     """The engine's fixed step against the closed loop itself (Radau at rtol 1e-10: within 4e-11 rad of rtol 1e-12)."""
+    assert_reaches_the_closed_loop(name, engine_run(name))
+
+
+def test_quick_return_at_its_converged_step_reaches_the_closed_loop():
+    """At a step that resolves its boundary layer RK4 reaches the quick-return's closed loop: the step check
+    accepts the run and θ is within the issue's 1e-6 rad.  (This case's heavier plant has a layer mode of
+    1.39e6 1/s: the nominal figure step, 2 µs, is just beyond its limit and flagged; 1 µs is inside.)"""
+    # measured: θ 1.4e-7 rad, θ̇ 3.7e-7, τ 5e-8, U 2.6e-7; the multipliers, computed from q̈ where the layer's
+    # slope (1.39e6 1/s) multiplies every state error, λ 1.3e-5 and λ_c 3.5e-5 relative, friction 1.9e-6
+    assert_reaches_the_closed_loop("quick_return", engine_run("quick_return", dt=1e-6, save_every=5000, step_check=True),
+                                   field_tol=1e-4)
+
+
+def assert_reaches_the_closed_loop(name, traj, field_tol=1e-6):
     case = CASES[name]
     nominal = jm.mechanism(name)
-    traj = engine_run(name)
     t = np.asarray(traj.t)
     f = reference_loop(name)
     sol = solve_ivp(lambda tk, x: [x[1], f(tk, x[0], x[1]).qdd], (0.0, case["t_final"]),
@@ -185,4 +200,4 @@ def test_engine_reaches_the_closed_loop(name):
     print(name, "closed loop:", {key: f"{v:.1e}" for key, v in err.items()})
     assert err["theta"] <= case["tol"], err
     for key, v in err.items():  # measured: 5.6e-7 (λ_c, slider-crank), 2.2e-9 (toggle)
-        assert v <= 1e-6, (key, err)
+        assert v <= field_tol, (key, err)
