@@ -18,18 +18,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _precision, integrators, stability
+from . import _precision, integrators, stability
 from ._scalarize import materialised, scalarize
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
 from .integrators import INTEGRATORS
-from .kinematics import check_assembly, placement, same_kinematics, velocity_map
+from .kinematics import check_assembly, placement, same_kinematics
 from .loads import Loads
 from .model import Mechanism, all_concrete, unknown_name
 from .reference import KINDS, Reference, setpoint
 from .schedule import coefficients, is_schedule
 from .status import Status
-from .terms import reduced_inertia
 
 MAX_STEPS = 10_000_000
 """Upper limit on ``t_final / dt`` for one call (a longer run should be split)."""
@@ -198,19 +197,6 @@ clear effect at B = 1."""
 def batch_compiler_options() -> dict | None:
     """:data:`BATCH_COMPILER_OPTIONS` when the default backend is the CPU, else ``None`` (for ``jax.jit``)."""
     return dict(BATCH_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
-
-
-STABILITY_LIMIT = stability.REAL_LIMIT
-"""``dt·rate`` beyond which each explicit integrator is unstable on a decaying mode ``ẋ = −rate·x``."""
-
-
-def sliding_rate(mech: Mechanism, q) -> jax.Array:
-    """``max eig(A⁻¹ LᵀL)`` [1/s]: how fast ``−L s1`` (Eq. 15) alone drives ``s1`` to zero.
-
-    Inside the boundary layer the switching term adds a faster mode (:func:`jaxmech.stability.path_rate`).
-    """
-    L = velocity_map(mech, q)
-    return jnp.max(jnp.real(jnp.linalg.eigvals(_linalg.solve(reduced_inertia(mech, q), L.T @ L))))
 
 
 def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "rk4", *, gains: Gains | None = None,
