@@ -1,6 +1,7 @@
 """The command line: outputs, one-line errors with exit status 2, failures with exit status 1."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -118,6 +119,17 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     report = (out / "report.md").read_text()
     assert "| claim | measured | criterion | holds |" in report
     assert len(metrics["claims"]) >= 13  # ten deterministic claims and one robustness claim per mechanism
+    # the claims' values as the README quotes them (settling times on the 5 ms sample grid: exact samples)
+    cases = metrics["cases"]
+    assert cases["slider_crank"]["settling_time_2pct_final"] == pytest.approx(0.81, abs=2.5e-3)
+    assert cases["quick_return"]["settling_time_2pct"] == pytest.approx(1.06, abs=2.5e-3)
+    assert cases["quick_return"]["overshoot"] == pytest.approx(0.0092, abs=5e-5)  # the claim that fails
+    assert cases["toggle"]["settling_time_2pct"] == pytest.approx(0.785, abs=2.5e-3)
+    assert cases["toggle_friction"]["settling_time_2pct"] == pytest.approx(0.79, abs=2.5e-3)
+    failing = [c["claim"] for c in metrics["claims"][:10] if not c["holds"]]
+    assert failing == ["No overshoot (§5), quick-return"]
+    friction = next(c["measured"] for c in metrics["claims"] if c["claim"].startswith("Toggle: τ almost identical"))
+    assert re.search(r"= 1\.3[6-8] % of max", friction), friction
     assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
     assert all(r["draws"] == 4 for r in metrics["robustness"].values())
     assert "## Robustness (Monte Carlo)" in report

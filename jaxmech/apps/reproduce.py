@@ -39,9 +39,12 @@ CHOICES = {
     "eps": f"ε = {paper.GAINS.eps:g} (units of s1ᵀLᵀY1, Eq. 25), the same for all three: thin enough that the switching "
            f"term acts over most of the transient, thick enough for a smooth τ.  A thinner layer ε = {paper.EPS_THIN:g} "
            "is shown for the slider-crank, where gravity is left uncompensated inside the layer.",
-    "dt": "RK4, dt = 1 ms for the slider-crank; 0.1 ms for the quick-return (its A(θ) varies 300× and its |LᵀY1| reaches "
-          "600 N·m, so the ε-layer is thin: results change by < 2e-3 rad from 0.1 ms to 0.01 ms) and for the toggle "
-          "(its sliding mode decays at ~4000 1/s, beyond RK4's stability at 1 ms).",
+    "dt": (f"RK4 at steps the step check accepts and that are converged (docs/parameters.md): "
+           f"{paper.DT['slider_crank'] * 1e3:g} ms for the slider-crank ({paper.THIN_LAYER_DT * 1e3:g} ms for its thin "
+           f"layer, whose mode at ε = {paper.EPS_THIN:g} is beyond RK4 at 1 ms), {paper.DT['toggle'] * 1e3:g} ms for the "
+           f"toggle (its sliding mode decays at ~4000 1/s) and {paper.DT['quick_return'] * 1e6:g} µs for the quick-return "
+           "(its boundary layer's mode reaches 1.35e6 1/s: RK4 is stable to 2.06 µs; there θ is within 3e-9 rad of the "
+           "closed loop, against 8e-4 rad at 0.1 ms)."),
     "friction": f"Toggle friction case: Coulomb μ = {paper.TOGGLE_FRICTION:g} on slider B (the paper's F_B), with the "
                 "normal force taken from the guide reaction of the constraint solution; the controller does not know it.",
 }
@@ -166,7 +169,7 @@ def _robust_report(robust: dict, m: dict) -> str:
                      f"{st['p95']:.3f} | {100 * r['overshoot']['p95']:.2f} | {pt['p5']:.4g} / {pt['p50']:.4g} / "
                      f"{pt['p95']:.4g} | {r['force_error_final']['p95']:.3g} | {r['seconds']:.1f} |")
     lines += ["", "`jaxmech reproduce --draws 1000` runs the full study (1,000 draws per mechanism, several minutes on "
-              "2 cores); the default is 32 draws so that the whole reproduction, compilation included, stays under a minute.", ""]
+              "2 cores); the default is 32 draws (`--draws 0` skips the study).", ""]
     return "\n".join(lines)
 
 
