@@ -10,16 +10,17 @@ from jaxmech import integrators, stability
 GAINS = jm.Gains()
 T_FINAL = 0.2  # the toggle's fastest layer mode (4e3 1/s) is at t = 0.18 s on the paper move
 DTS = tuple(T_FINAL / n for n in (1000, 320, 280, 250))  # 0.2 ms (resolved) and 0.63-0.8 ms, around RK4's limit on the sliding mode
+STEPS = 1000  # every dt runs this many steps (0.2-0.8 s, each past T_FINAL): one compiled batch per kind of run for all dts
 PER_DT = 64
 
 
-def _toggle_runs(dt, scales, step_check):
+def _toggle_runs(dt, steps, scales, step_check):
     nominal = jm.mechanism("toggle")
     ref = jm.setpoint(5.76, 15.0)
 
     def one(s):
         plant = nominal.with_params(**{k: nominal.params[k] * s[i] for i, k in enumerate(nominal.geometry.masses)})
-        return jm.simulate(plant, GAINS, ref, [4.712], [0.0], T_FINAL, dt, controller=nominal,
+        return jm.simulate(plant, GAINS, ref, [4.712], [0.0], steps * dt, dt, controller=nominal,
                            step_check=step_check)
 
     return jax.vmap(one)(scales)
@@ -27,17 +28,22 @@ def _toggle_runs(dt, scales, step_check):
 
 def test_monte_carlo_near_the_limit_flags_exactly_the_wrong_runs():
     """256 toggles (masses ±20 %, dt around the limit): every run more than 1e-3 rad from the same run at dt/10
-    is flagged unstable step, none that agrees within 1e-5 rad is."""
+    is flagged unstable step, none that agrees within 1e-5 rad is.
+
+    Each dt runs STEPS steps, so that the three kinds of run (checked, unchecked, at dt/10) are one compilation
+    each for all four dts: the horizons are 0.2 s (the resolved dt) to 0.8 s, each covering T_FINAL and the
+    layer mode's peak at 0.18 s."""
     rng = np.random.default_rng(0)
     nominal = jm.mechanism("toggle")
     wrong, right, flagged_wrong, flagged_right = 0, 0, 0, 0
     for dt in DTS:
         scales = jnp.asarray(rng.uniform(0.8, 1.2, (PER_DT, len(nominal.geometry.masses))))
-        checked = _toggle_runs(dt, scales, True)
-        plain = _toggle_runs(dt, scales, False)
-        fine = _toggle_runs(dt / 10, scales, False)
+        checked = _toggle_runs(dt, STEPS, scales, True)
+        plain = _toggle_runs(dt, STEPS, scales, False)
+        fine = _toggle_runs(dt / 10, 10 * STEPS, scales, False)
         stride = (fine.t.shape[1] - 1) // (plain.t.shape[1] - 1)
         np.testing.assert_allclose(np.asarray(fine.t[0, ::stride]), np.asarray(plain.t[0]), atol=1e-12)
+        assert float(plain.t[0, -1]) >= T_FINAL - 1e-12  # every horizon covers the layer mode's peak
         diff = np.abs(np.asarray(plain.q[:, :, 0]) - np.asarray(fine.q[:, ::stride, 0])).max(axis=1)
         flagged = np.asarray(checked.status) == jm.Status.UNSTABLE_STEP
         assert not (np.asarray(plain.status) == jm.Status.UNSTABLE_STEP).any()  # step_check=False: never flagged
@@ -56,9 +62,10 @@ def test_monte_carlo_near_the_limit_flags_exactly_the_wrong_runs():
 
 def test_stability_functions_and_limits():
     """R(z) of each registered method against its one-step matrix on ẏ = λy (as q̈ = λ q̇), and the real-axis limits."""
+    amplification = jax.jit(integrators.amplification, static_argnums=0)  # one compilation per method, not op by op
     for name in ("euler", "heun", "rk4", "ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43"):
         for z in (-0.5, -2.0, -2.7, -10.0):
-            M = integrators.amplification(name, jnp.zeros((1, 1)), jnp.full((1, 1), z), 1.0)
+            M = amplification(name, jnp.zeros((1, 1)), jnp.full((1, 1), z), 1.0)
             assert abs(float(M[1, 1]) - float(np.real(integrators.STABILITY[name](z)))) < 1e-12 * max(1.0, abs(float(M[1, 1])))
     for name, x in stability.REAL_LIMIT.items():
         if name in stability._POLYNOMIALS:
