@@ -187,7 +187,8 @@ def test_simulate_runs_the_lean_loop_and_shares_kinematics_only_when_safe():
         traj = jm.simulate(plant, GAINS, ref, t_final=0.3, dt=1e-3, controller=controller, loads=loads, save_every=30)
         system = closed_loop.ClosedLoop(plant, controller, GAINS, ref, loads, derivation="array")
         out, status, *_ = _rollout(system, jnp.asarray(plant.geometry.q0, float), jnp.zeros(1), jnp.asarray(1e-3),
-                                  integrator="rk4", n_save=11, save_every=30, checkpoint=False, fuse=False)
+                                  integrator="rk4", n_save=11, save_every=30, checkpoint=False, fuse=False,
+                                  step_check=False)
         assert int(status) == int(traj.status) == 0
         for f in ("q", "qd", *FIELDS):
             assert _relative(getattr(traj, f), out[f]) <= 1e-11, f
