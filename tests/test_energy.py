@@ -40,7 +40,7 @@ def test_energy_conserved_over_full_turns(name, formulation):
 
     x0 = (jnp.array([q0]), jnp.array([qd0]))
     E, residual, theta = run(x0)
-    E0 = float(jm.energy(mech, *x0))
+    E0 = float(jax.jit(jm.energy)(mech, *x0))  # compiled like the energies of the run (op by op it takes a second)
     drift = float(jnp.abs(E - E0).max()) / abs(E0)
     assert drift < 1e-9, drift
     assert float(residual.max()) < 1e-12
