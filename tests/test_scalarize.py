@@ -29,12 +29,15 @@ def test_same_values_and_gradients(rng, name, regressor, switching):
     env = closed_loop(mech, {k: 1.1 * v for k, v in mech.params.items()}, regressor, switching, loads)  # a wrong model
     fused = jax.jit(scalarize(rhs))
     plain = jax.jit(rhs)
+
+    def value_and_grad(f):  # q ↦ (∂f(q)[0]/∂q, f(q)) of the jitted f: one compilation for the six states
+        return jax.jit(jax.grad(lambda q_, qd_: (lambda v: (v[0], v))(f(env, 0.1, q_, qd_)), has_aux=True))
+
+    grad_plain, grad_fused = value_and_grad(plain), value_and_grad(fused)
     qs, qds = random_states(name, rng, 6)
     for q, qd in zip(qs, qds):
-        a, b = plain(env, 0.1, q, qd), fused(env, 0.1, q, qd)
+        (ga, a), (gb, b) = grad_plain(q, qd), grad_fused(q, qd)
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * (1 + np.max(np.abs(a))))
-        ga = jax.grad(lambda q_: plain(env, 0.1, q_, qd)[0])(q)
-        gb = jax.grad(lambda q_: fused(env, 0.1, q_, qd)[0])(q)
         np.testing.assert_allclose(gb, ga, rtol=1e-10, atol=1e-10 * (1 + np.max(np.abs(ga))))
 
 
@@ -54,9 +57,10 @@ def test_under_vmap_the_batch_runs_elementwise():
     batched = jax.vmap(scalarize(rhs), in_axes=(None, None, 0, 0))
     hlo = jax.jit(batched).lower(env, 0.1, jnp.ones((64, 1)), jnp.ones((64, 1))).as_text()
     assert "dot_general" not in hlo and "stablehlo.sine" not in hlo and "asin" not in hlo
-    np.testing.assert_allclose(batched(env, 0.1, jnp.full((3, 1), 4.0), jnp.zeros((3, 1))),
-                               jax.vmap(rhs, in_axes=(None, None, 0, 0))(env, 0.1, jnp.full((3, 1), 4.0),
-                                                                         jnp.zeros((3, 1))), rtol=1e-12)
+    # compiled (op by op the scalar program is thousands of dispatches)
+    np.testing.assert_allclose(jax.jit(batched)(env, 0.1, jnp.full((3, 1), 4.0), jnp.zeros((3, 1))),
+                               jax.jit(jax.vmap(rhs, in_axes=(None, None, 0, 0)))(env, 0.1, jnp.full((3, 1), 4.0),
+                                                                                  jnp.zeros((3, 1))), rtol=1e-12)
 
 
 def test_control_flow_constant_folding_and_fallback():
