@@ -5,7 +5,7 @@ first (the CLI and the tests do).  In float32 it warns once.  The layers, bottom
 listed in ``docs/architecture.md``.
 """
 
-from . import integrators, kinematics, loads, metrics, paper, reference, schedule, terms
+from . import convergence, integrators, kinematics, loads, metrics, paper, reference, schedule, terms
 from .closed_loop import ClosedLoop, acceleration, observe
 from .control import GAIN_NAMES, Gains, control, sliding_surface
 from .dynamics import applied_force, constraint_forces, forward_dynamics, multipliers, normal_forces
@@ -46,7 +46,7 @@ __all__ = [
     "MonteCarloResult", "PAPER_MECHANISMS", "Reference", "Schedule", "Spread", "Status", "Trajectory", "acceleration",
     "applied_force", "batch_compiler_options", "check_assembly", "christoffel", "constraint", "constraint_forces",
     "constraint_jacobian",
-    "control", "coriolis_matrix", "energy", "forward_dynamics", "full_coordinates", "gravity_vector", "integrators",
+    "control", "convergence", "coriolis_matrix", "energy", "forward_dynamics", "full_coordinates", "gravity_vector", "integrators",
     "is_singular", "kinematics", "kinetic_energy", "loads", "mass_matrix", "mechanism", "metrics", "model_terms",
     "monte_carlo", "multipliers", "newton_dependent", "normal_forces", "observe", "paper", "periodic",
     "point_positions", "potential_energy", "quintic", "reduced_inertia", "reference", "save_stride", "schedule", "setpoint",

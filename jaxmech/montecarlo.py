@@ -39,17 +39,20 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from . import convergence
 from . import metrics as _metrics
 from .control import Gains
 from .io import config_hash, ensure_writable_dir, write_json, write_npz
 from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
-from .simulate import batch_compiler_options, check_horizon, save_stride, simulate, suggested_dt
+from .simulate import MAX_STEPS, batch_compiler_options, check_horizon, save_stride, simulate, suggested_dt
 from .status import Status
 
 CANDIDATES = 32
 ENVELOPE_POINTS = 201
+STEP_CHECK_SAMPLES = 16
+"""Samples a study re-runs at ``dt / 4`` to check that its figures are converged in the step."""
 
 
 @dataclass(frozen=True)
@@ -240,6 +243,7 @@ def monte_carlo(
     memory_mb: float = 256.0,
     out_dir=None,
     progress: Callable[[int, int], None] | None = None,
+    step_check: int = STEP_CHECK_SAMPLES,
 ) -> MonteCarloResult:
     """Simulate ``n`` plants drawn from ``spread`` under the nominal controller.
 
@@ -254,6 +258,9 @@ def monte_carlo(
         out_dir: where finished chunks are saved; a rerun with the same configuration
             resumes from them (a folder from another study is refused).
         progress: called as ``progress(done, n)`` after each chunk (the CLI draws a bar from it).
+        step_check: re-run this many of the ok samples (evenly spread over them) at ``dt / 4`` and
+            compare their figures (:mod:`jaxmech.convergence`); the verdict is ``summary["step_check"]``
+            (0: no check).
 
     Returns:
         :class:`MonteCarloResult` (``.summary`` holds the statistics).
@@ -268,6 +275,8 @@ def monte_carlo(
                           regressor=regressor, t_final=t_final)
     if not (math.isfinite(save_dt) and save_dt > 0):
         raise ValueError(f"save_dt={save_dt} must be > 0")
+    if not (isinstance(step_check, (int, np.integer)) and step_check >= 0):
+        raise ValueError(f"step_check={step_check!r} must be a non-negative integer (samples re-run at dt/4)")
     check_horizon(t_final, dt)
     n_steps = round(t_final / dt)
     save_every = save_stride(t_final, dt, save_dt)
@@ -294,9 +303,12 @@ def monte_carlo(
         chunk_dir = _prepare_resume(Path(out_dir), config)
         chunk_size = config["chunk_size"]
 
-    run_chunk = _chunk_function(mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
-                                t_final, dt, save_every, integrator, switching, regressor,
-                                spread.friction is not None, spread.slider_force is not None, mesh, envelope_stride)
+    chunk_function = functools.partial(
+        _chunk_function, mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
+        t_final)
+    statics = (integrator, switching, regressor, spread.friction is not None, spread.slider_force is not None, mesh,
+               envelope_stride)
+    run_chunk = chunk_function(dt, save_every, *statics)
     # shared by every sample: host values, replicated over the mesh (on every process alike)
     shared = jax.tree_util.tree_map(np.asarray, (gains, reference, q0, qd0))
     sharding = NamedSharding(mesh, P("batch"))
@@ -335,7 +347,34 @@ def monte_carlo(
         t_status=merged["t_status"], rejected=merged["rejected"], t_envelope=t_all[::envelope_stride],
         theta=merged["theta"], tau=merged["tau"], lam=merged["lam"])
     result.summary = summarize(result)
+    if step_check and n_steps * convergence.REFINE > MAX_STEPS:
+        result.summary["step_check"] = convergence.StepConvergence(dt, dt / convergence.REFINE, {}, {},
+                                                                   (convergence.TOO_LONG,)).as_dict()
+    elif step_check:
+        refined = chunk_function(dt / convergence.REFINE, save_every * convergence.REFINE, *statics)
+        check = _step_check(refined, shared, mech, spread, seed, result, step_check, n_dev, sharding, dt, save_every * dt)
+        result.summary["step_check"] = check.as_dict()
     return result
+
+
+def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, sharding, dt, sample_dt):
+    """:class:`jaxmech.convergence.StepConvergence` of ``k`` ok samples (evenly spread) re-run at ``dt / 4``."""
+    ok = np.flatnonzero(result.ok)
+    refined_dt = dt / convergence.REFINE
+    if ok.size == 0:
+        return convergence.StepConvergence(dt, refined_dt, {}, {}, ("no ok sample",))
+    rows = ok[np.unique(np.linspace(0, ok.size - 1, min(k, ok.size)).round().astype(int))]
+    ids = result.index[rows]
+    padded = np.concatenate([ids, np.full(-ids.size % n_dev, ids[-1])])
+    draws = draw_samples(mech, spread, seed, padded)
+    args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
+    if n_dev > 1:
+        args = _to_global(args, sharding)
+    mets, status, *_ = _to_host(run_chunk(*shared, *args))
+    fine = {name: np.asarray(v)[: ids.size] for name, v in mets.items()}
+    coarse = {name: np.asarray(v)[rows] for name, v in result.metrics.items()}
+    return convergence.compare(coarse, fine, dt, refined_dt, sample_dt, status=np.asarray(status)[: ids.size],
+                               samples=ids.tolist())
 
 
 def _to_global(tree, sharding):

@@ -90,11 +90,14 @@ class Case:
     def gains(self) -> Gains:
         return Gains(eps=self.eps)
 
-    def run(self) -> tuple[Mechanism, Gains, Trajectory]:
+    def run(self, refine: int = 1) -> tuple[Mechanism, Gains, Trajectory]:
+        """The case at its step ``dt / refine`` (``refine > 1``: the check that its figures are converged), sampled
+        every :data:`SAVE_DT`."""
         mech = mechanism(self.mechanism)
         loads = Loads(coulomb=np.array([TOGGLE_FRICTION, 0.0])) if self.friction else None
-        traj = simulate(mech, self.gains, reference(mech), t_final=T_FINAL, dt=self.dt,
-                        save_every=save_stride(T_FINAL, self.dt, SAVE_DT), loads=loads)
+        dt = self.dt / refine
+        traj = simulate(mech, self.gains, reference(mech), t_final=T_FINAL, dt=dt,
+                        save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads)
         return mech, self.gains, traj
 
 

@@ -95,15 +95,19 @@ class Trajectory:
         return self.t <= jnp.expand_dims(self.t_status, -1)
 
     def status_message(self) -> str:
-        """``"ok"``, or what went wrong and when (for one trajectory), e.g. ``"unstable step at t = 0.17 s:
-        rate 3.98e+03 1/s, safe dt <= 0.0007 s (rk4)"``."""
+        """``"ok"``, or what went wrong and when (for one trajectory), e.g. ``"unstable step at t = 0.03 s: the
+        closed loop's fastest mode there (the boundary layer's included) has rate 4.29e+03 1/s, stable only for
+        dt <= 0.00065 s (rk4); a step that resolves it: dt = 0.0002 s"`` (half the stability limit)."""
         code = Status(int(np.asarray(self.status)))
         if code == Status.OK:
             return "ok"
         text = f"{code.label} at t = {float(np.asarray(self.t_status)):.6g} s"
         if code == Status.UNSTABLE_STEP:
-            text += (f": rate {float(np.asarray(self.status_rate)):.3g} 1/s, safe dt <= "
-                     f"{float(np.asarray(self.safe_dt)):.3g} s" + (f" ({self.integrator})" if self.integrator else ""))
+            rate = float(np.asarray(self.status_rate))
+            text += (f": the closed loop's fastest mode there (the boundary layer's included) has rate {rate:.3g} 1/s, "
+                     f"stable only for dt <= {float(np.asarray(self.safe_dt)):.3g} s"
+                     + (f" ({self.integrator}); a step that resolves it: dt = "
+                        f"{stability.suggested_dt(rate, self.integrator):g} s" if self.integrator in stability.REAL_LIMIT else ""))
         return text
 
 

@@ -184,8 +184,10 @@ def test_unstable_step_is_a_status_with_the_safe_step():
     assert 2.5e3 < float(bad.status_rate) < 4.5e3
     # the safe step is the RK4 limit on that rate, and the run at it is stable
     assert abs(float(bad.safe_dt) * float(bad.status_rate) - 2.785293563405282) < 1e-6
-    assert bad.status_message().startswith("unstable step at t = 0 s: rate ")
-    assert "safe dt <= 0.00095" in bad.status_message()
+    assert bad.status_message().startswith("unstable step at t = 0 s: the closed loop's fastest mode there")
+    assert "stable only for dt <= 0.00095" in bad.status_message()
+    # the step offered: within half the limit on that rate (2.785 / 2 / 2.92e3 = 4.8e-4 s), of the form {1, 2, 5}·10^k
+    assert bad.status_message().endswith("a step that resolves it: dt = 0.0002 s")
     assert not np.asarray(bad.valid)[1:].any()  # every later sample is marked untrustworthy
     good = jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-4)
     assert good.status_message() == "ok" and float(good.safe_dt) == np.inf and float(good.status_rate) == 0.0

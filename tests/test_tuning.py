@@ -76,13 +76,14 @@ def test_settling_terms_on_a_first_order_response_with_an_offset():
 def test_sample_clip_clips_each_plant_and_drops_non_finite_ones():
     from tuning.optimize import _clipped_value_and_grad
 
-    def per_sample(z):  # three "plants": gradients -2, 200 and +inf at z = 0
-        return jnp.stack([(z[0] - 1.0) ** 2, 100.0 * (z[0] + 1.0) ** 2, jnp.sqrt(jnp.abs(z[0]))])
+    def per_sample(z):  # three "plants": gradients -2, 200 and +inf at z = 0; the third one's run not ok
+        values = jnp.stack([(z[0] - 1.0) ** 2, 100.0 * (z[0] + 1.0) ** 2, jnp.sqrt(jnp.abs(z[0]))])
+        return values, jnp.array([jm.Status.OK, jm.Status.OK, jm.Status.UNSTABLE_STEP])
 
-    val, g, dropped = _clipped_value_and_grad(per_sample, "mean", 0.2, 50.0)(jnp.zeros(1))
-    assert float(val) == pytest.approx(101.0 / 3.0) and int(dropped) == 1
+    val, g, dropped, not_ok = _clipped_value_and_grad(per_sample, "mean", 0.2, 50.0)(jnp.zeros(1))
+    assert float(val) == pytest.approx(101.0 / 3.0) and int(dropped) == 1 and int(not_ok) == 1
     np.testing.assert_allclose(g, [(-2.0 + 50.0) / 3.0])  # 200 clipped to 50, the infinite one left out
-    val, g, _ = _clipped_value_and_grad(per_sample, "cvar", 1 / 3, 50.0)(jnp.zeros(1))  # the worst plant alone
+    val, g, _, _ = _clipped_value_and_grad(per_sample, "cvar", 1 / 3, 50.0)(jnp.zeros(1))  # the worst plant alone
     assert float(val) == pytest.approx(100.0) and float(g[0]) == pytest.approx(50.0)
     with pytest.raises(ValueError, match="sample_clip=0.0 must be > 0"):
         tune(MECH, Objective.preset("paper", torque_limit=5.3), REF, steps=1, sample_clip=0.0, **KW)
@@ -202,3 +203,24 @@ def test_gradient_free_baselines_count_rollouts_and_minimise():
     rs = random_search(f, 2, 50, seed=1, per_eval=16)
     assert [r[0] for r in rs] == [16 * (k + 1) for k in range(50)]
     assert all(b >= a for a, b in zip([r[1] for r in rs][1:], [r[1] for r in rs][:-1]))  # best-so-far never rises
+
+
+def test_no_flagged_or_unconverged_iterate_is_returned():
+    from tuning import Surrogate
+
+    obj = Objective.preset("paper", torque_limit=5.3)
+    # ε/ᾱ = 0.005 under the real law (no surrogate floor): the layer's mode is beyond RK4 at 1 ms
+    init = jm.Gains(eps=0.05, alpha_bar=10.0)
+    res = tune(MECH, obj, REF, steps=3, init=init, surrogate=Surrogate(), **KW)
+    flagged = [h["step"] for h in res.history if h.get("not_ok")]
+    assert 0 in flagged and res.best_step not in flagged
+    check = res.step_check
+    assert check["converged"] and check["step"] == res.best_step and check["refined_dt"] == KW["dt"] / 4
+    np.testing.assert_allclose(check["loss_at_dt"], check["loss_at_refined_dt"], rtol=0.02)
+    assert check["loss_at_dt"][0] == pytest.approx(res.history[res.best_step]["loss"], rel=1e-12)
+    # a flagged iterate is ranked after every iterate whose runs ended ok, whatever its loss
+    from tuning.optimize import _checked_best
+
+    history = [{"step": 0, "loss": 0.1, "not_ok": 1, "z": [0.0]}, {"step": 1, "loss": 0.5, "z": [1.0]}]
+    step, z, _ = _checked_best(history, None, lambda dt: (None, lambda z: (jnp.ones(1), jnp.zeros(1, int))), 1e-3)
+    assert step == 1 and float(z[0]) == 1.0

@@ -14,6 +14,13 @@ step resolves along the reference being tuned (``ε/ᾱ ≥ ρ``, ``floor_refere
 exact gradient describes the loss's trend at the scale of an optimiser step
 (``benchmarks/descent.py``); ``Surrogate()`` tunes the law unchanged.
 
+Every reported iterate holds at a finer step: the training plants' runs must end ok (a run
+flagged for an unstable step, :mod:`jaxmech.stability`, describes the integrator; such iterates
+are counted in ``history[i]["not_ok"]`` and never returned), and the returned iterate's
+per-plant losses at ``dt / 4`` must agree with those at ``dt`` within 2 %
+(:data:`jaxmech.convergence.RTOL`; ``TuneResult.step_check``); an iterate that fails is rejected
+for the next best, at most :data:`STEP_CHECK_CANDIDATES` of them.
+
 Checkpoints (``checkpoint.json``: iterate, optimiser state, history, configuration) are
 written atomically every ``checkpoint_every`` steps and on Ctrl-C; ``resume=True``
 continues bit-for-bit.  A non-finite loss or gradient stops the run with
@@ -22,6 +29,7 @@ continues bit-for-bit.  A non-finite loss or gradient stops the run with
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -35,6 +43,7 @@ import numpy as np
 import optax
 
 import jaxmech as jm
+from jaxmech import convergence
 from jaxmech.io import config_hash, ensure_writable_dir, write_json
 from jaxmech.model import unknown_name
 
@@ -60,6 +69,14 @@ class TuneResult:
     mode: str = "forward"  # how the gradients were taken: "forward" or "reverse"
     reference: object = None  # the reference the tuned gains go with (the given one unless move_time was tuned)
     eps_floor: float | None = None  # ρ: the tuned ε is at least ρ ᾱ (None: no floor)
+    step_check: dict | None = None  # the returned iterate's training losses at dt against dt/4 (see the module docstring)
+
+
+STEP_CHECK_CANDIDATES = 5
+"""How many of the best iterates :func:`tune` checks at ``dt / 4`` before it gives up (and says so)."""
+
+STEP_CHECK_LOSS_FLOOR = 1e-3
+"""The per-plant loss below which the step check compares absolutely (``RTOL × 1e-3``)."""
 
 
 def training_plants(mech, spread, n, seed) -> dict:
@@ -72,7 +89,7 @@ def training_plants(mech, spread, n, seed) -> dict:
 
 def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
               risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False, switching="sat",
-              surrogate: Surrogate | None = None, move_time=None):
+              surrogate: Surrogate | None = None, move_time=None, with_status=False):
     """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable.
 
     ``z`` holds ``names`` in the unconstrained space of :mod:`tuning.params`; the other gains
@@ -83,6 +100,8 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
     ``switching`` is the user's law; ``surrogate`` (:class:`tuning.surrogate.Surrogate`, default
     ``Surrogate()``: the law unchanged) what the law is during tuning.  Both returned functions
     take an optional second argument ``widen``, the continuation factor on ``ε`` (``None``: 1).
+    ``with_status=True``: each returns ``(value, status)``, ``status`` the per-plant
+    :class:`jaxmech.Status` codes of the runs (the largest over smoothing samples).
     """
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
     save_every = jm.save_stride(t_final, dt, save_dt)
@@ -93,23 +112,28 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
 
     def one(gains, ref, p, mu):
         loads = jm.Loads(coulomb=mu) if friction else None
-        return jm.simulate(mech.with_params(**p), gains, ref, q0, jnp.zeros_like(q0), t_final, dt, controller=mech,
+        traj = jm.simulate(mech.with_params(**p), gains, ref, q0, jnp.zeros_like(q0), t_final, dt, controller=mech,
                            save_every=save_every, loads=loads, switching=law, checkpoint=checkpoint)
+        return objective(traj), traj.status
 
     def unsmoothed(z, widen):
         ref = gainparams.to_reference(z, names, bounds, reference, q0, move_time)
         g = gainparams.to_gains(z, names, bounds, base, domain, sur.floor(mech, ref, dt))
         g = g if widen is None else widened(g, widen)
-        return jax.vmap(lambda p, mu: objective(one(g, ref, p, mu)))(draws["params"], draws["mu"])
+        return jax.vmap(lambda p, mu: one(g, ref, p, mu))(draws["params"], draws["mu"])
 
     def per_sample(z, widen=None):
         if shifts is None:
-            return unsmoothed(z, widen)
-        return jnp.mean(jax.vmap(lambda d: unsmoothed(z + d, widen))(shifts), axis=0)
+            v, status = unsmoothed(z, widen)
+        else:
+            v, status = jax.vmap(lambda d: unsmoothed(z + d, widen))(shifts)
+            v, status = jnp.mean(v, axis=0), jnp.max(status, axis=0)
+        return (v, status) if with_status else v
 
     def loss(z, widen=None):
-        v = per_sample(z, widen)
-        return jnp.sum(risk_weights(v, risk, cvar_alpha) * v)
+        v, status = per_sample(z, widen) if with_status else (per_sample(z, widen), None)
+        value = jnp.sum(risk_weights(v, risk, cvar_alpha) * v)
+        return (value, status) if with_status else value
 
     return loss, per_sample
 
@@ -129,13 +153,18 @@ def risk_weights(values, risk="mean", cvar_alpha=0.2):
 
 
 def _and_value(f):
-    """``z -> (f(z), f(z))`` from one evaluation: with ``has_aux``, jacfwd returns the primal it computed anyway."""
+    """``z -> (v, (v, status))`` of ``f(z) = (v, status)`` from one evaluation: with ``has_aux``, jacfwd returns
+    the primal it computed anyway."""
 
     def both(z, *args):
-        v = f(z, *args)
-        return v, v
+        v, status = f(z, *args)
+        return v, (v, status)
 
     return both
+
+
+def _not_ok(status):
+    return jnp.sum(status != jm.Status.OK)
 
 
 def _clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip):
@@ -147,22 +176,22 @@ def _clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip):
     """
 
     def value_and_grad(z, widen=None):
-        jac, v = jax.jacfwd(_and_value(per_sample), has_aux=True)(z, *(() if widen is None else (widen,)))
+        jac, (v, status) = jax.jacfwd(_and_value(per_sample), has_aux=True)(z, *(() if widen is None else (widen,)))
         norms = jnp.linalg.norm(jac, axis=-1)
         finite = jnp.isfinite(norms)
         scale = jnp.where(finite, jnp.minimum(1.0, sample_clip / jnp.where(finite & (norms > 0), norms, 1.0)), 0.0)
         w = risk_weights(v, risk, cvar_alpha)
         g = jnp.sum((w * scale)[:, None] * jnp.where(finite[:, None], jac, 0.0), axis=0)
-        return jnp.sum(w * v), g, jnp.sum(~finite)
+        return jnp.sum(w * v), g, jnp.sum(~finite), _not_ok(status)
 
     return value_and_grad
 
 
-def _save(path, z, opt_state, step, history, config, best):
+def _save(path, z, opt_state, step, history, config):
     leaves = jax.tree_util.tree_leaves(opt_state)
     write_json(path, {"config": config, "hash": config_hash(config), "step": step, "z": np.asarray(z).tolist(),
                       "opt_state": [{"dtype": str(np.asarray(x).dtype), "value": np.asarray(x).tolist()} for x in leaves],
-                      "history": history, "best": {"loss": best[0], "z": np.asarray(best[1]).tolist()}})
+                      "history": history})
 
 
 def _load(path, config, opt_state_template):
@@ -176,8 +205,7 @@ def _load(path, config, opt_state_template):
         raise TuningError(f"cannot resume from {path}: it was written for another run (differs in: {what})")
     treedef = jax.tree_util.tree_structure(opt_state_template)
     leaves = [jnp.asarray(np.asarray(x["value"], dtype=x["dtype"])) for x in ck["opt_state"]]
-    best = (ck["best"]["loss"], jnp.asarray(ck["best"]["z"]))
-    return jnp.asarray(ck["z"]), jax.tree_util.tree_unflatten(treedef, leaves), ck["step"], ck["history"], best
+    return jnp.asarray(ck["z"]), jax.tree_util.tree_unflatten(treedef, leaves), ck["step"], ck["history"]
 
 
 def check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip):
@@ -225,7 +253,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     through a thin boundary layer the exact gradient of a switching law can spike by many orders
     of magnitude for one step, and unclipped that spike would steer Adam's moments for dozens
     of steps.  The result holds the iterate with the lowest training loss seen (``best_step``;
-    with continuation, among the iterates at the final ``ε`` only).
+    with continuation, among the iterates at the final ``ε`` only) whose training runs ended ok
+    and whose losses hold at ``dt / 4`` (``TuneResult.step_check``; the module docstring).
 
     ``switching`` is the user's law; ``surrogate`` (:class:`tuning.surrogate.Surrogate`, default
     :data:`DEFAULT_SURROGATE`) changes it during tuning (smooth switching, a floor on ``ε/ᾱ``,
@@ -247,16 +276,19 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     friction = spread is not None and spread.friction is not None
     loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt,
                                  risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"),
-                                 switching=switching, surrogate=surrogate, move_time=move_time)
+                                 switching=switching, surrogate=surrogate, move_time=move_time, with_status=True)
     if sample_clip is None and mode == "forward":
-        value_and_grad = jax.jit(lambda z, w: (lambda g, v: (v, g, 0))(*jax.jacfwd(_and_value(loss), has_aux=True)(z, w)))
+        value_and_grad = jax.jit(lambda z, w: (lambda g, aux: (aux[0], g, 0, _not_ok(aux[1])))(
+            *jax.jacfwd(_and_value(loss), has_aux=True)(z, w)))
     elif sample_clip is None:
-        value_and_grad = jax.jit(lambda z, w: (*jax.value_and_grad(loss)(z, w), 0))
+        value_and_grad = jax.jit(lambda z, w: (lambda aux, g: (aux[0], g, 0, _not_ok(aux[1])))(
+            *jax.value_and_grad(loss, has_aux=True)(z, w)))
     else:
         value_and_grad = jax.jit(_clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip))
     opt = optimizer or default_optimizer()
     if isinstance(opt, optax.GradientTransformationExtraArgs):  # line searches (optax.lbfgs) call the loss themselves
-        update = jax.jit(lambda g, state, z, val: opt.update(g, state, z, value=val, grad=g, value_fn=loss))
+        value_fn = lambda z_: loss(z_)[0]  # noqa: E731
+        update = jax.jit(lambda g, state, z, val: opt.update(g, state, z, value=val, grad=g, value_fn=value_fn))
     else:
         update = jax.jit(lambda g, state, z, val: opt.update(g, state, z))
     z = gainparams.from_gains(init, names, bounds, move_time)
@@ -273,12 +305,11 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
               "sample_clip": sample_clip, "switching": switching, "surrogate": asdict(surrogate)}
     config = json.loads(json.dumps(config, default=str))
     history, start = [], 0
-    best = (math.inf, z)
     ck_path = None
     if out_dir is not None:
         ck_path = ensure_writable_dir(out_dir) / "checkpoint.json"
         if resume and ck_path.exists():
-            z, state, start, history, best = _load(ck_path, config, state)
+            z, state, start, history = _load(ck_path, config, state)
         elif resume:
             raise TuningError(f"cannot resume: {ck_path} does not exist")
     batch_size = draws["mu"].shape[0] * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
@@ -290,21 +321,20 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     try:
         while step < steps:
             widen = surrogate.widening(step)
-            val, g, dropped = value_and_grad(z, None if widen == 1.0 else jnp.asarray(widen))
-            val, gnorm, dropped = float(val), float(jnp.linalg.norm(g)), int(dropped)
+            val, g, dropped, not_ok = value_and_grad(z, None if widen == 1.0 else jnp.asarray(widen))
+            val, gnorm, dropped, not_ok = float(val), float(jnp.linalg.norm(g)), int(dropped), int(not_ok)
             if not (math.isfinite(val) and math.isfinite(gnorm)):
                 cause = "loss" if not math.isfinite(val) else "gradient"
                 raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
             tuned = gainparams.values(z, names, bounds)
-            if val < best[0] and widen == 1.0:  # losses at a widened ε are another function: not compared
-                best = (val, z)
             updates, new_state = update(g, state, z, val)
             new_z = optax.apply_updates(z, updates)
             rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step \
                 + batch_size * _line_search_evaluations(new_state)
             entry = {"step": step, "loss": val, "grad_norm": gnorm, "rollouts": rollouts,
-                     "gains": {n: np.asarray(v).tolist() for n, v in tuned.items()}, **({"dropped": dropped} if dropped else {})}
+                     "gains": {n: np.asarray(v).tolist() for n, v in tuned.items()}, **({"dropped": dropped} if dropped else {}),
+                     **({"not_ok": not_ok} if not_ok else {}), "z": np.asarray(z).tolist()}
             if widen != 1.0:
                 entry["widen"] = widen
             previous = history[-1] if history else None
@@ -326,19 +356,48 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                 rate = (history[-1]["rollouts"] - rollouts0) / (time.perf_counter() - t0)
                 progress({**history[-1], "steps": steps, "rollouts_per_s": rate})
             if ck_path is not None and (step % checkpoint_every == 0 or step == steps):
-                _save(ck_path, z, state, step, history, config, best)
+                _save(ck_path, z, state, step, history, config)
     except KeyboardInterrupt:
         if ck_path is not None and len(history) == step:
-            _save(ck_path, z, state, step, history, config, best)
+            _save(ck_path, z, state, step, history, config)
         raise
-    best_z = best[1] if math.isfinite(best[0]) else z
-    best_step = next((h["step"] for h in history if h["loss"] == best[0] and "widen" not in h), None)
+    check_loss = functools.partial(make_loss, mech, objective, reference, names, bounds, init, draws, t_final=t_final,
+                                   risk=risk, cvar_alpha=cvar_alpha, friction=friction, switching=switching,
+                                   surrogate=surrogate, move_time=move_time, with_status=True)
+    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt)
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
     best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
     rho = surrogate.floor(mech, best_ref, dt)
     rho = None if rho is None else float(rho)
     return TuneResult(gainparams.to_gains(best_z, names, bounds, init, schedule_domain(q0, reference), rho), init, history,
-                      np.asarray(best_z), best_step, mode, best_ref, rho)
+                      np.asarray(best_z), best_step, mode, best_ref, rho, step_check)
+
+
+def _checked_best(history, z_last, make_checked_loss, dt):
+    """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose per-plant
+    losses at ``dt / 4`` agree with those at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
+    :data:`STEP_CHECK_CANDIDATES` best; the best of them, marked not converged, when none does.
+
+    Candidates are the iterates at the final ``ε`` (no continuation factor); without history, the initial one.
+    """
+    final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
+    ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
+    candidates = [(h["step"], jnp.asarray(h["z"])) for h in ranked] or [(None, z_last)]
+    refined_dt = dt / convergence.REFINE
+    at_dt = jax.jit(make_checked_loss(dt=dt)[1])
+    at_refined = jax.jit(make_checked_loss(dt=refined_dt)[1])
+    rejected = []
+    for step, z in candidates:
+        (coarse, status), (fine, _) = at_dt(z), at_refined(z)
+        coarse, fine, status = np.asarray(coarse), np.asarray(fine), np.asarray(status)
+        close = np.abs(coarse - fine) <= convergence.RTOL * np.maximum(np.abs(fine), STEP_CHECK_LOSS_FLOOR)
+        record = {"step": step, "dt": dt, "refined_dt": refined_dt, "loss_at_dt": coarse.tolist(),
+                  "loss_at_refined_dt": fine.tolist(), "not_ok": int(np.sum(status != jm.Status.OK))}
+        if close.all() and record["not_ok"] == 0:
+            return step, z, {**record, "converged": True, "rejected": rejected}
+        rejected.append(record)
+    step, z = candidates[0]
+    return step, z, {**rejected[0], "converged": False, "rejected": rejected[1:]}
 
 
 def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.GradientTransformation:

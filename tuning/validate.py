@@ -3,9 +3,12 @@
 Training draws come from ``seed`` (default 0) of a :class:`jaxmech.Spread`; validation uses
 another seed (default 1), so the two batches are independent samples of the same spread.
 :func:`held_out` runs :func:`jaxmech.monte_carlo` once per set of gains on the same
-validation plants and :func:`compare` reports the p95 of the settling time (2 % band around
-``θ_d``, and around the final value) and of the peak ``|τ|``, with the change against the
-first set (the paper's gains).
+validation plants, at a step whose figures are converged (the study's step check,
+:mod:`jaxmech.convergence`: a quarter of the step gives the same figures on re-run samples;
+where it does not, the study is repeated at that quarter), and :func:`compare` reports the
+p95 of the settling time (2 % band around ``θ_d``, and around the final value) and of the
+peak ``|τ|``, with the change against the first set (the paper's gains), the step used and
+its check.
 """
 
 from __future__ import annotations
@@ -18,16 +21,25 @@ KEYS = {"settling_time_2pct": "settling 2 % of θ_d [s]", "settling_time_2pct_fi
         "peak_torque": "peak |τ| [N·m]", "overshoot": "overshoot [-]"}
 
 
-def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0, dt=None) -> dict:
+def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0, dt=None, levels=2) -> dict:
     """``{label: MonteCarloResult}`` of each set of ``gains`` on the same ``n`` validation plants.
 
     A value of ``gains`` is a :class:`jaxmech.Gains` (run with ``reference``) or a pair
     ``(gains, its own reference)`` (as ``TuneResult.reference`` after tuning ``move_time``).
+    Each study starts at ``dt`` (``None``: :func:`jaxmech.suggested_dt`) and is repeated at a
+    quarter of its step while its step check fails, at most ``levels`` times
+    (``summary["step_check"]`` says whether the last one passed).
     """
     runs = {}
     for label, g in gains.items():
         g, ref = g if isinstance(g, tuple) else (g, reference)
-        runs[label] = jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=dt)
+        h = dt
+        for level in range(levels + 1):
+            runs[label] = r = jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=h)
+            check = r.summary["step_check"]
+            if check["converged"] or level == levels:
+                break
+            h = check["refined_dt"]
     return runs
 
 
@@ -43,8 +55,10 @@ def compare(results: dict) -> dict:
     table = {}
     for label in labels:
         r = results[label]
+        check = r.summary.get("step_check", {})
         table[label] = {"ok": int(r.ok.sum()), "failed": int((~r.ok).sum()),
-                        **{f"p95_{k}": _p95(r.metrics[k], r.ok) for k in KEYS}}
+                        **{f"p95_{k}": _p95(r.metrics[k], r.ok) for k in KEYS},
+                        "dt": check.get("dt"), "converged": check.get("converged"), "step_check": check}
     base = table[labels[0]]
     for label in labels[1:]:
         row = table[label]

@@ -152,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     num.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4", help="fixed-step integrator (default rk4)")
     num.add_argument("--save-dt", type=float, default=paper.SAVE_DT,
                      help=f"output sample interval [s] (default {paper.SAVE_DT:g})")
+    num.add_argument("--no-step-check", dest="step_check", action="store_false",
+                     help="skip the re-run at dt/4 that checks every printed figure agrees within 2 %% (by default "
+                          "it runs, and a failed check says so; summary.json step_check)")
     num.add_argument("--out", default=None, help="output folder (default ./out/simulate-MECH)")
 
     mc = sub.add_parser("montecarlo", help="robustness study: simulate N plants drawn from parameter spreads",
@@ -179,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--dt", type=float, default=None, help="fixed RK4 step [s] (default: as for simulate)")
     mc.add_argument("--chunk", type=int, default=None, help="samples per chunk (default: from --memory-mb)")
     mc.add_argument("--memory-mb", type=float, default=256.0, help="memory budget per chunk [MiB] (default 256)")
+    mc.add_argument("--step-check", type=int, default=16, metavar="N",
+                    help="re-run N of the ok samples at dt/4 and check that every figure agrees within 2 %% "
+                         "(summary.json step_check; 0: no check; default 16)")
     mc.add_argument("--devices", type=int, default=None,
                     help="host CPU devices to shard over (default: one per core); ignored on GPU/TPU")
     mc.add_argument("--out", default=None, help="output folder (default ./out/montecarlo-MECH)")
@@ -328,6 +334,7 @@ def _cmd_simulate(args) -> int:
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
+    from ..convergence import REFINE, compare
     from ..simulate import check_gains, simulate
     from .plotting import panel_figure
 
@@ -359,8 +366,13 @@ def _cmd_simulate(args) -> int:
     n_steps = round(args.t_final / dt)
     print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps) ...",
           file=sys.stderr)
-    traj = simulate(mech, gains, ref, [q0], [args.qd0], args.t_final, dt, regressor=args.regressor,
-                    switching=args.switching, integrator=args.integrator, save_every=save_every, loads=loads)
+    run = lambda h, k: simulate(mech, gains, ref, [q0], [args.qd0], args.t_final, h, regressor=args.regressor,  # noqa: E731
+                                switching=args.switching, integrator=args.integrator, save_every=k, loads=loads)
+    traj = run(dt, save_every)
+    check = None
+    if args.step_check:
+        fine = run(dt / REFINE, save_every * REFINE)
+        check = compare(metrics.summary(traj), metrics.summary(fine), dt, dt / REFINE, save_every * dt, status=traj.status)
     fields = {k: getattr(traj, k) for k in ("t", "q", "qd", "Q", "q_d", "lam", "lam_d", "lam_c", "U", "tau", "s1",
                                              "f", "x", "friction", "normal")}
     summary = {
@@ -372,6 +384,7 @@ def _cmd_simulate(args) -> int:
         "loads": {"slider_force": args.slider_force, "coulomb": args.friction, "viscous": args.viscous},
         "status": traj.status_message(), "t_status": float(traj.t_status),
         "metrics": metrics.summary(traj), "sliders": list(geo.sliders),
+        "step_check": None if check is None else check.as_dict(),
     }
     write_npz(out / "trajectory.npz", status=traj.status, t_status=traj.t_status, **fields)
     write_json(out / "summary.json", summary)
@@ -381,6 +394,8 @@ def _cmd_simulate(args) -> int:
     m = summary["metrics"]
     print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
           f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
+    if check is not None:
+        print(f"step check: {check.message()}")
     print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'}, {out / 'response.png'}")
     if traj.status_message() != "ok":
         print(f"jaxmech: simulation stopped: {traj.status_message()} (results up to then are in {out})", file=sys.stderr)
@@ -427,6 +442,7 @@ def _cmd_montecarlo(args) -> int:
     if args.chunk is not None:
         _at_least(args.chunk, "chunk", 1)
     _positive(args.memory_mb, "memory-mb")
+    _at_least(args.step_check, "step-check", 0)
     spread = Spread(relative=_spreads(args.spread), distribution=args.distribution,
                     friction=_range(args.friction, "friction") if args.friction else None,
                     q0=args.q0_spread,
@@ -441,7 +457,7 @@ def _cmd_montecarlo(args) -> int:
     print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s), dt = {dt:g} s ...", file=sys.stderr)
     result = monte_carlo(mech, gains, setpoint(geo.q_target, args.lambda_d), spread, args.n, args.seed,
                          t_final=args.t_final, dt=dt, chunk_size=args.chunk, memory_mb=args.memory_mb, out_dir=out,
-                         progress=ProgressBar("samples"))
+                         progress=ProgressBar("samples"), step_check=args.step_check)
     write_npz(out / "samples.npz", index=result.index, mu=result.mu, q0=result.q0, slider_force=result.slider_force,
               status=result.status, t_status=result.t_status, rejected=result.rejected, t_envelope=result.t_envelope,
               theta=result.theta, tau=result.tau, lam=result.lam,
@@ -454,6 +470,11 @@ def _cmd_montecarlo(args) -> int:
     pt = s["metrics"]["peak_torque"]
     print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {st['p50']} s, "
           f"p95 {st['p95']} s; peak |τ| p95 {pt['p95']} N·m")
+    if "step_check" in s:
+        check = s["step_check"]
+        print(f"step check ({len(check.get('samples', []))} samples at dt = {check['refined_dt']:g} s): "
+              + ("converged, every figure within 2 %" if check["converged"] else
+                 "NOT converged (" + ", ".join(check["failing"]) + f"): rerun with --dt {check['refined_dt']:g}"))
     print(f"wrote {out / 'samples.npz'}, {out / 'summary.json'} and PNGs in {out}")
     return 0 if s["ok"] else 1
 
@@ -492,9 +513,9 @@ def _cmd_tune(args) -> int:
     from tuning import Objective, check_options, check_preset, default_optimizer, lbfgs_optimizer, tune, validate
 
     from .. import metrics, paper
+    from ..convergence import converged_simulation
     from ..io import write_json
     from ..mechanisms import mechanism
-    from ..simulate import simulate
     from .plotting import heldout_figure, loss_figure, panel_figure
     from .progress import print_tuning_step
 
@@ -515,7 +536,7 @@ def _cmd_tune(args) -> int:
     if args.torque_limit is not None:
         _positive(args.torque_limit, "torque-limit")
     dt, save_every = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, paper.SAVE_DT)
-    before = simulate(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every)
+    before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every)
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
     objective = Objective.preset(args.objective, torque_limit=limit)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
@@ -526,7 +547,8 @@ def _cmd_tune(args) -> int:
                   dt=dt, out_dir=out, resume=args.resume, sample_clip=args.sample_clip, progress=print_tuning_step)
     g = result.gains
     gains = g.as_dict()
-    after = simulate(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every)
+    # the reported figures at a step where they are converged (the tuned layer may need a finer one than training)
+    after, after_check = converged_simulation(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every)
     write_json(out / "gains.json", gains)
     written = [out / "gains.json"]
     if result.reference.kind != ref.kind:  # the tuned gains go with a shaped reference (move_time, move_knots[n])
@@ -542,13 +564,15 @@ def _cmd_tune(args) -> int:
     if spread is not None:
         print(f"held-out validation: {args.validation} plants (seed 1), paper and tuned gains ...", file=sys.stderr)
         runs = validate.held_out(mech, {"paper gains": paper.GAINS, "tuned": (g, result.reference)}, spread, ref,
-                                 n=args.validation, seed=1, t_final=args.t_final, dt=dt)
+                                 n=args.validation, seed=1, t_final=args.t_final, dt=min(before_check.dt, after_check.dt))
         heldout = validate.compare(runs)
         heldout_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
         written.append(out / "heldout_envelope.png")
     write_json(out / "history.json", {"history": result.history, "objective": objective.weights, "torque_limit": limit,
                                       "names": list(names), "before": metrics.summary(before),
-                                      "after": metrics.summary(after), "comparison": comparison, "held_out": heldout})
+                                      "after": metrics.summary(after), "comparison": comparison, "held_out": heldout,
+                                      "step_check": {"training": result.step_check, "before": before_check.as_dict(),
+                                                     "after": after_check.as_dict()}})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
                  [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": paper.LAMBDA_D})
     loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
@@ -557,8 +581,15 @@ def _cmd_tune(args) -> int:
     shown = {k: (f"{v:.4g}" if isinstance(v, float) else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]")
              for k, v in gains.items()}
     print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v}' for k, v in shown.items())}{move}")
+    train = result.step_check
+    print(f"training step check (best iterate's losses at dt = {train['dt']:g} s against {train['refined_dt']:g} s): "
+          + ("converged" if train["converged"] else "NOT converged")
+          + (f", {len(train['rejected'])} better iterate(s) rejected" if train["rejected"] else ""))
     print(f"settling (2 %): {b['settling_time_2pct']:.3f} → {a['settling_time_2pct']:.3f} s; overshoot "
-          f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m")
+          f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m"
+          f" (at dt = {before_check.dt:g} → {after_check.dt:g} s)")
+    for label, check in (("paper gains", before_check), ("tuned", after_check)):
+        print(f"step check, {label}: {check.message()}")
     if heldout is not None:
         for label, row in heldout.items():
             change = "" if label == "paper gains" else " (" + ", ".join(
@@ -566,7 +597,8 @@ def _cmd_tune(args) -> int:
                 if row.get(f"change_{k}") is not None) + ")"
             print(f"held-out {label}: p95 settling {row['p95_settling_time_2pct']:.3f} s (θ_d band), "
                   f"{row['p95_settling_time_2pct_final']:.3f} s (final-value band), p95 peak |τ| "
-                  f"{row['p95_peak_torque']:.4g} N·m{change}")
+                  f"{row['p95_peak_torque']:.4g} N·m{change}; dt = {row['dt']:g} s, step check "
+                  + ("converged" if row["converged"] else "NOT converged"))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 

@@ -20,12 +20,12 @@ import numpy as np
 
 from tuning import Objective, tune
 
-from .. import metrics, paper
+from .. import convergence, metrics, paper
 from ..control import GAIN_NAMES, Gains
 from ..dynamics import multipliers
 from ..io import ensure_writable_dir, write_json, write_text
 from ..mechanisms import PAPER_MECHANISMS, mechanism
-from ..montecarlo import monte_carlo
+from ..montecarlo import STEP_CHECK_SAMPLES, monte_carlo
 from ..paper import CASES, LAMBDA_D, SAVE_DT, T_FINAL
 from ..simulate import save_stride, simulate
 from ..terms import model_terms
@@ -148,8 +148,9 @@ def _robust_claims(robust: dict) -> list[dict]:
             claim=f"{name}: insensitive to mass (±20 %) and friction (μ ≤ 0.5) variation (§1, §5)",
             measured=f"{r['ok']}/{r['draws']} settle; settling time (2 %, final value) p5–p95 {st['p5']:.3f}–{st['p95']:.3f} s "
                      f"(width {100 * spread_st:.0f} % of the median); peak |τ| p5–p95 {pt['p5']:.4g}–{pt['p95']:.4g} N·m",
-            criterion="every draw ok and the p5–p95 width of the settling time and of peak |τ| ≤ 20 % of their medians",
-            holds=bool(r["failed"] == 0 and spread_st <= 0.2 and spread_pt <= 0.2)))
+            criterion="every draw ok, the p5–p95 width of the settling time and of peak |τ| ≤ 20 % of their medians, "
+                      "the figures converged at dt/4",
+            holds=bool(r["failed"] == 0 and spread_st <= 0.2 and spread_pt <= 0.2 and r["step_check"]["converged"])))
     return rows
 
 
@@ -160,15 +161,18 @@ def _robust_report(robust: dict, m: dict) -> str:
              "Masses ±20 % (uniform, every body), Coulomb friction μ ∈ [0, 0.5] on every slider (unknown to the controller, "
              "which keeps the nominal model), seed 0. Percentiles over the draws:", "",
              "| mechanism | draws | failed | dt [s] | settle 2 % (final) p5 / p50 / p95 [s] | overshoot p95 [%] | "
-             "peak |τ| p5 / p50 / p95 [N·m] | final |λ−λ_d| p95 [N] | time [s] |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "peak |τ| p5 / p50 / p95 [N·m] | final |λ−λ_d| p95 [N] | at dt/4 | time [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in robust.items():
         st, pt = _nan_for_none(r["settling_time_2pct_final"]), _nan_for_none(r["peak_torque"])
         r = {**r, "overshoot": _nan_for_none(r["overshoot"]), "force_error_final": _nan_for_none(r["force_error_final"])}
         lines.append(f"| {name} | {r['draws']} | {r['failed']} | {r['dt']:g} | {st['p5']:.3f} / {st['p50']:.3f} / "
                      f"{st['p95']:.3f} | {100 * r['overshoot']['p95']:.2f} | {pt['p5']:.4g} / {pt['p50']:.4g} / "
-                     f"{pt['p95']:.4g} | {r['force_error_final']['p95']:.3g} | {r['seconds']:.1f} |")
-    lines += ["", "`jaxmech reproduce --draws 1000` runs the full study (1,000 draws per mechanism, several minutes on "
+                     f"{pt['p95']:.4g} | {r['force_error_final']['p95']:.3g} | {_check_cell(r['step_check'])} | "
+                     f"{r['seconds']:.1f} |")
+    lines += ["", f"At dt/4: up to {STEP_CHECK_SAMPLES} of the ok draws re-run at a quarter of the step, every figure "
+              "compared (`jaxmech.convergence`).",
+              "", "`jaxmech reproduce --draws 1000` runs the full study (1,000 draws per mechanism, several minutes on "
               "2 cores); the default is 32 draws (`--draws 0` skips the study).", ""]
     return "\n".join(lines)
 
@@ -200,8 +204,8 @@ def _report(claims, m, cases, elapsed) -> str:
         "",
         "## Cases",
         "",
-        "| case | mechanism | ε | dt [s] | friction | settle 2 % [s] | settle 5 % [s] | overshoot [%] | offset [rad] | final |λ−λ_d| [N] | peak |τ| [N·m] | status |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| case | mechanism | ε | dt [s] | friction | settle 2 % [s] | settle 5 % [s] | overshoot [%] | offset [rad] | final |λ−λ_d| [N] | peak |τ| [N·m] | status | at dt/4 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cases:
         r = m[c.key]
@@ -211,10 +215,13 @@ def _report(claims, m, cases, elapsed) -> str:
             f"| {c.key} | {c.mechanism} | {c.eps:g} | {c.dt:g} | {'μ = 0.3 on B' if c.friction else '—'} | "
             f"{'never' if not np.isfinite(s2) else f'{s2:.3f}'} | {'never' if not np.isfinite(s5) else f'{s5:.3f}'} | "
             f"{100 * r['overshoot']:.3f} | {r['steady_state_error']:.2e} | {r['force_error_final']:.3g} | "
-            f"{r['peak_torque']:.4g} | {r['status']} |"
+            f"{r['peak_torque']:.4g} | {r['status']} | {_check_cell(r['step_check'])} |"
         )
     lines += [
         "",
+        f"The last column re-runs each case at a quarter of its step: every figure of `metrics.json` agrees within "
+        f"{100 * convergence.RTOL:g} % (times within one sample; floors near zero in `jaxmech.convergence.TOLERANCES`), "
+        "or the figures that do not are named.",
         "Settling times are the first time after which θ stays within ±2 % (±5 %) of the step around θ_d; "
         "`metrics.json` also has them around the final value, and the reaching time of the sliding surface.",
         "The paper's printed x_B (0.343 → 0.443 m) include an offset lp = 0.055 m that Eq. (29) leaves out; "
@@ -230,16 +237,26 @@ def _report(claims, m, cases, elapsed) -> str:
     return "\n".join(lines)
 
 
+def _check_cell(check: dict) -> str:
+    """A report cell for a :class:`jaxmech.convergence.StepConvergence` record."""
+    if check is None:
+        return "—"
+    if check["converged"]:
+        return f"converged (≤ {100 * check['rtol']:g} %)"
+    return "**not converged**: " + ", ".join(check["failing"] or ["runs not ok"])
+
+
 def _nan_for_none(stats: dict) -> dict:
     """Percentiles with ``None`` (no successful draw) as NaN, for formatting."""
     return {k: (float("nan") if v is None else v) for k, v in stats.items()}
 
 
-def _robust_study(name: str, gains: Gains, draws: int):
-    """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller."""
+def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None):
+    """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller, at
+    ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`)."""
     mech = mechanism(name)
     return monte_carlo(mech, gains, paper.reference(mech), paper.robustness_spread(mech), draws, seed=0,
-                       t_final=T_FINAL, dt=paper.ROBUST_DT[name], save_dt=SAVE_DT)
+                       t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT)
 
 
 def _robustness(draws: int, progress) -> dict:
@@ -253,7 +270,7 @@ def _robustness(draws: int, progress) -> dict:
         out[name] = {"draws": draws, "ok": res.summary["ok"], "failed": res.summary["failed"], "dt": paper.ROBUST_DT[name],
                      "settling_time_2pct_final": s["settling_time_2pct_final"], "settling_time_5pct": s["settling_time_5pct"],
                      "overshoot": s["overshoot"], "peak_torque": s["peak_torque"], "force_error_final": s["force_error_final"],
-                     "seconds": time.perf_counter() - t0}
+                     "step_check": res.summary["step_check"], "seconds": time.perf_counter() - t0}
     return out
 
 
@@ -281,22 +298,24 @@ def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
                        f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
 
 
-def _tuned_section(runs, draws, tune_steps, tuned_dir, progress) -> dict:
+def _tuned_section(runs, cases, draws, tune_steps, tuned_dir, progress) -> dict:
     out = {}
     for name in PAPER_MECHANISMS:
         t0 = time.perf_counter()
         mech, paper_gains, paper_traj = runs[name]
         gains, source = _tuned_gains(name, runs, tune_steps, tuned_dir, progress)
         case = next(c for c in CASES if c.key == name)
-        traj = simulate(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
-                        save_every=save_stride(T_FINAL, case.dt, SAVE_DT))
-        row = {"source": source, "gains": gains.as_dict(),
+        # tuned gains may need a finer step than the paper's: the one at which their figures are converged
+        traj, check = convergence.converged_simulation(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
+                                                       save_every=save_stride(T_FINAL, case.dt, SAVE_DT))
+        row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
+               "paper_step_check": cases[name]["step_check"],
                "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
         if draws:
-            res = _robust_study(name, gains, draws)
+            res = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]))
             s = res.summary["metrics"]
             row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
-                             "peak_torque": s["peak_torque"]}
+                             "peak_torque": s["peak_torque"], "step_check": res.summary["step_check"]}
         row["seconds"] = time.perf_counter() - t0
         out[name] = row
     return out
@@ -308,9 +327,9 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
     lines = ["## Tuned against paper gains", "",
              "Each mechanism with the paper's gains and with tuned gains, nominal plant (and, with draws, the robustness "
              "draws above). Settling: 2 % band around θ_d.", "",
-             "| mechanism | gains (Λ, K, ε, ᾱ) | settle 2 % [s] | overshoot [%] | peak |τ| [N·m] | final |λ−λ_d| [N] | "
-             "robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | source |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| mechanism | gains (Λ, K, ε, ᾱ) | dt [s] | settle 2 % [s] | overshoot [%] | peak |τ| [N·m] | final |λ−λ_d| [N] | "
+             "robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | at dt/4 (nominal; robust) | source |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def settle(x):
         return "never" if not np.isfinite(x) else f"{x:.3f}"
@@ -319,18 +338,17 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
         for label in ("paper", "tuned"):
             m = row[label]
             g = row["gains"] if label == "tuned" else paper.GAINS.as_dict()
-            if label == "paper" and name in robust:
-                rb = (robust[name]["settling_time_2pct_final"]["p95"], robust[name]["peak_torque"]["p95"])
-            elif label == "tuned" and "robust" in row:
-                rb = (row["robust"]["settling_time_2pct_final"]["p95"], row["robust"]["peak_torque"]["p95"])
-            else:
-                rb = None
+            rb_run = robust.get(name) if label == "paper" else row.get("robust")
+            rb = None if rb_run is None else (rb_run["settling_time_2pct_final"]["p95"], rb_run["peak_torque"]["p95"])
+            nominal_check = row["paper_step_check"] if label == "paper" else row["step_check"]
+            checks = _check_cell(nominal_check) + "; " + ("—" if rb_run is None else _check_cell(rb_run["step_check"]))
             # p95 is None where every draw failed (e.g. each flagged unstable at this step): say so
             rb_text = ("—", "—") if rb is None else tuple("all failed" if v is None else format(v, spec)
                                                           for v, spec in zip(rb, (".3f", ".4g")))
+            dt = nominal_check["dt"]
             lines.append(f"| {name} ({label}) | {g['Lambda']:.4g}, {g['K']:.4g}, {g['eps']:.4g}, {g['alpha_bar']:.4g} | "
-                         f"{settle(m['settling_time_2pct'])} | {100 * m['overshoot']:.2f} | {m['peak_torque']:.4g} | "
-                         f"{m['force_error_final']:.3g} | {rb_text[0]} | {rb_text[1]} | "
+                         f"{dt:g} | {settle(m['settling_time_2pct'])} | {100 * m['overshoot']:.2f} | {m['peak_torque']:.4g} | "
+                         f"{m['force_error_final']:.3g} | {rb_text[0]} | {rb_text[1]} | {checks} | "
                          f"{'paper' if label == 'paper' else row['source']} |")
     lines += ["", "`jaxmech reproduce --tuned DIR` takes the gains from `DIR/<mechanism>/gains.json` (as `jaxmech tune "
               "MECH --out DIR/MECH` writes them, e.g. robustly tuned ones) instead of tuning here.", ""]
@@ -359,15 +377,19 @@ def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = 8, tun
         mech, gains, traj = case.run()
         runs[case.key] = (mech, gains, traj)
         s = metrics.summary(traj)
+        fine = case.run(refine=convergence.REFINE)[2]  # every figure checked against a quarter of the step
+        check = convergence.compare(s, metrics.summary(fine), case.dt, case.dt / convergence.REFINE,
+                                    float(traj.t[1] - traj.t[0]), status=traj.status)
+        s["step_check"] = check.as_dict()
         s["status"] = traj.status_message()
         s["force_loop_deviation"] = float(_force_error_check(mech, traj, gains.K))
         s["final_theta"] = float(traj.q[-1, 0])
         s["target_theta"] = float(mech.geometry.q_target[0])
         m[case.key] = s
         progress(f"      settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
-                 f"peak |τ| {s['peak_torque']:.3g} N·m  [{time.perf_counter() - t0:.1f} s]")
+                 f"peak |τ| {s['peak_torque']:.3g} N·m; step check: {check.message()}  [{time.perf_counter() - t0:.1f} s]")
     robust = _robustness(draws, progress) if draws else {}
-    tuned = _tuned_section(runs, draws, tune_steps, tuned_dir, progress) if (tune_steps or tuned_dir) else {}
+    tuned = _tuned_section(runs, m, draws, tune_steps, tuned_dir, progress) if (tune_steps or tuned_dir) else {}
     progress("writing figures and animations ...")
     figures = _figures(out, runs)
     for key in ("slider_crank", "quick_return", "toggle"):

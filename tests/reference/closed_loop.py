@@ -62,8 +62,10 @@ def sat(x: float) -> float:
 
 def closed_loop(name: str, plant: dict, controller: dict, gains: Gains, q_d: float, lam_d: float,
                 load=0.0, friction: Friction | None = None, switching: str = "sat"):
-    """``f(t, q, q̇) -> Observation`` of the closed loop for a constant set-point ``q_d``."""
+    """``f(t, q, q̇) -> Observation`` of the closed loop for a constant set-point ``q_d`` [rad], or for a moving
+    reference given as a function ``q_d(t) -> (q_d, q̇_d, q̈_d)``."""
     model = MODELS[name]
+    desired = q_d if callable(q_d) else (lambda t: (q_d, 0.0, 0.0))
 
     def evaluate(t, q, qd):
         P = model(q, qd, plant)
@@ -71,9 +73,10 @@ def closed_loop(name: str, plant: dict, controller: dict, gains: Gains, q_d: flo
         n, m, ns = P.Q.size, P.Phi_Q.shape[0], P.x.size
         f_load = np.broadcast_to(np.asarray(load, float), (ns,))
         # --- control law on the controller's model
-        e, ed = q - q_d, qd
+        q_des, qd_des, qdd_des = desired(t)
+        e, ed = q - q_des, qd - qd_des
         s1 = ed + gains.Lambda * e
-        v, a = -gains.Lambda * e, -gains.Lambda * ed
+        v, a = qd_des - gains.Lambda * e, qdd_des - gains.Lambda * ed
         N1 = C.M @ C.Ld + C.Nc @ C.L
         Y1 = (C.M @ C.L * a + N1 * v + C.NG) / gains.alpha
         sigma = s1 * float(C.L @ Y1)
