@@ -48,9 +48,13 @@ TOLERANCES = {
 TOO_LONG = "refined run beyond MAX_STEPS"
 
 
+def _floor(key, sample_dt):
+    return sample_dt * (1 + 1e-9) if key in TIMES else TOLERANCES.get(key, 0.0)
+
+
 def _agree(key, coarse, fine, sample_dt, rtol):
     coarse, fine = np.asarray(coarse, float), np.asarray(fine, float)
-    floor = sample_dt * (1 + 1e-9) if key in TIMES else TOLERANCES.get(key, 0.0)
+    floor = _floor(key, sample_dt)
     both_inf = np.isinf(coarse) & np.isinf(fine) & (np.sign(coarse) == np.sign(fine))
     with np.errstate(invalid="ignore"):
         close = np.abs(coarse - fine) <= np.maximum(rtol * np.abs(fine), floor)
@@ -73,24 +77,28 @@ class StepConvergence:
     failing: tuple = ()
     unresolved: int = 0
     samples: list = field(default_factory=list)  # the checked samples' indices (a batch)
+    sample_dt: float = 0.0  # the runs' sample interval [s]
 
     @property
     def converged(self) -> bool:
         return not self.failing and not self.unresolved
 
     def worst(self) -> tuple[str, float] | None:
-        """The figure with the largest relative difference and that difference (``None`` if all are equal)."""
+        """The figure with the largest relative difference and that difference, among the values the relative
+        tolerance governs (not those within their absolute floor of zero); ``None`` if there are none."""
         diffs = {}
         for k in self.coarse:
             c, f = np.asarray(self.coarse[k], float), np.asarray(self.fine[k], float)
-            finite = np.isfinite(c) & np.isfinite(f)
+            finite = np.isfinite(c) & np.isfinite(f) & (RTOL * np.abs(f) >= _floor(k, self.sample_dt))
             if finite.any():
                 d = np.abs(c - f)[finite] / np.maximum(np.abs(f)[finite], 1e-300)
                 diffs[k] = float(np.max(d))
         return max(diffs.items(), key=lambda kv: kv[1]) if diffs else None
 
     def as_dict(self) -> dict:
+        worst = self.worst()
         return {"dt": self.dt, "refined_dt": self.refined_dt, "converged": self.converged,
+                "largest_difference": None if worst is None else {"figure": worst[0], "relative": worst[1]},
                 "failing": list(self.failing), "unresolved": self.unresolved, "rtol": RTOL,
                 **({"samples": self.samples} if self.samples else {}),
                 "at_dt": _jsonable(self.coarse), "at_refined_dt": _jsonable(self.fine)}
@@ -132,7 +140,8 @@ def compare(coarse: dict, fine: dict, dt: float, refined_dt: float, sample_dt: f
     unresolved = 0 if status is None else int(np.sum(np.asarray(status) != Status.OK))
     as_float = lambda d: {k: (float(v) if np.ndim(v) == 0 else np.asarray(v, float)) for k, v in d.items()}  # noqa: E731
     return StepConvergence(float(dt), float(refined_dt), as_float({k: coarse[k] for k in keys}),
-                           as_float({k: fine[k] for k in keys}), failing, unresolved, [int(i) for i in samples])
+                           as_float({k: fine[k] for k in keys}), failing, unresolved, [int(i) for i in samples],
+                           float(sample_dt))
 
 
 def converged_simulation(plant, gains, reference, q0=None, qd0=None, t_final: float = 2.0, dt: float = 1e-3, *,

@@ -89,7 +89,7 @@ def training_plants(mech, spread, n, seed) -> dict:
 
 def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
               risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False, switching="sat",
-              surrogate: Surrogate | None = None, move_time=None, with_status=False):
+              surrogate: Surrogate | None = None, move_time=None, with_status=False, floor_dt=None):
     """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable.
 
     ``z`` holds ``names`` in the unconstrained space of :mod:`tuning.params`; the other gains
@@ -101,7 +101,9 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
     ``Surrogate()``: the law unchanged) what the law is during tuning.  Both returned functions
     take an optional second argument ``widen``, the continuation factor on ``ε`` (``None``: 1).
     ``with_status=True``: each returns ``(value, status)``, ``status`` the per-plant
-    :class:`jaxmech.Status` codes of the runs (the largest over smoothing samples).
+    :class:`jaxmech.Status` codes of the runs (the largest over smoothing samples).  ``floor_dt``
+    (default ``dt``): the step the surrogate's ``ε`` floor is computed for, so that a run at a finer
+    ``dt`` can check the same law.
     """
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
     save_every = jm.save_stride(t_final, dt, save_dt)
@@ -118,7 +120,7 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
 
     def unsmoothed(z, widen):
         ref = gainparams.to_reference(z, names, bounds, reference, q0, move_time)
-        g = gainparams.to_gains(z, names, bounds, base, domain, sur.floor(mech, ref, dt))
+        g = gainparams.to_gains(z, names, bounds, base, domain, sur.floor(mech, ref, dt if floor_dt is None else floor_dt))
         g = g if widen is None else widened(g, widen)
         return jax.vmap(lambda p, mu: one(g, ref, p, mu))(draws["params"], draws["mu"])
 
@@ -385,7 +387,7 @@ def _checked_best(history, z_last, make_checked_loss, dt):
     candidates = [(h["step"], jnp.asarray(h["z"])) for h in ranked] or [(None, z_last)]
     refined_dt = dt / convergence.REFINE
     at_dt = jax.jit(make_checked_loss(dt=dt)[1])
-    at_refined = jax.jit(make_checked_loss(dt=refined_dt)[1])
+    at_refined = jax.jit(make_checked_loss(dt=refined_dt, floor_dt=dt)[1])  # the same law, a quarter of the step
     rejected = []
     for step, z in candidates:
         (coarse, status), (fine, _) = at_dt(z), at_refined(z)

@@ -3,12 +3,12 @@
 Training draws come from ``seed`` (default 0) of a :class:`jaxmech.Spread`; validation uses
 another seed (default 1), so the two batches are independent samples of the same spread.
 :func:`held_out` runs :func:`jaxmech.monte_carlo` once per set of gains on the same
-validation plants, at a step whose figures are converged (the study's step check,
-:mod:`jaxmech.convergence`: a quarter of the step gives the same figures on re-run samples;
-where it does not, the study is repeated at that quarter), and :func:`compare` reports the
-p95 of the settling time (2 % band around ``θ_d``, and around the final value) and of the
-peak ``|τ|``, with the change against the first set (the paper's gains), the step used and
-its check.
+validation plants, at a step whose figures are converged: the whole study is re-run at a
+quarter of its step and every plant's figures must agree (:mod:`jaxmech.convergence`; where
+they do not, the quarter step becomes the study's step).  :func:`compare` reports the p95 of
+the settling time (2 % band around ``θ_d``, and around the final value) and of the peak
+``|τ|`` at the step used and at its quarter side by side, with the change against the first
+set (the paper's gains).
 """
 
 from __future__ import annotations
@@ -26,21 +26,35 @@ def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0,
 
     A value of ``gains`` is a :class:`jaxmech.Gains` (run with ``reference``) or a pair
     ``(gains, its own reference)`` (as ``TuneResult.reference`` after tuning ``move_time``).
-    Each study starts at ``dt`` (``None``: :func:`jaxmech.suggested_dt`) and is repeated at a
-    quarter of its step while its step check fails, at most ``levels`` times
-    (``summary["step_check"]`` says whether the last one passed).
+    Each study starts at ``dt`` (``None``: :func:`jaxmech.suggested_dt`) and runs again at a
+    quarter of its step; while some plant's figures disagree (or its run at ``dt`` is not ok) the
+    quarter step becomes the study's, at most ``levels`` times.  ``summary["step_check"]`` is the
+    check of every plant; ``summary["refined"]`` the p95 of each figure of :data:`KEYS` at the quarter step.
     """
     runs = {}
     for label, g in gains.items():
         g, ref = g if isinstance(g, tuple) else (g, reference)
-        h = dt
+        run = lambda h: jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=h, step_check=0)  # noqa: E731
+        h = dt if dt is not None else jm.suggested_dt(mech, mech.geometry.q0, ref.q_end, gains=g, reference=ref,
+                                                        t_final=t_final)
+        coarse = run(h)
         for level in range(levels + 1):
-            runs[label] = r = jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=h)
-            check = r.summary["step_check"]
-            if check["converged"] or level == levels:
+            fine = run(h / jm.convergence.REFINE)
+            ok = coarse.ok | fine.ok
+            check = jm.convergence.compare({k: v[ok] for k, v in coarse.metrics.items()},
+                                           {k: v[ok] for k, v in fine.metrics.items()}, h, h / jm.convergence.REFINE,
+                                           _sample_dt(t_final, h), status=coarse.status[ok])
+            if check.converged or level == levels:
                 break
-            h = check["refined_dt"]
+            coarse, h = fine, h / jm.convergence.REFINE
+        coarse.summary["step_check"] = check.as_dict()
+        coarse.summary["refined"] = {"p95": {k: _p95(fine.metrics[k], fine.ok) for k in KEYS}, "ok": int(fine.ok.sum())}
+        runs[label] = coarse
     return runs
+
+
+def _sample_dt(t_final, dt, save_dt=0.005):
+    return jm.save_stride(t_final, dt, save_dt) * dt
 
 
 def _p95(values, ok):
@@ -58,7 +72,9 @@ def compare(results: dict) -> dict:
         check = r.summary.get("step_check", {})
         table[label] = {"ok": int(r.ok.sum()), "failed": int((~r.ok).sum()),
                         **{f"p95_{k}": _p95(r.metrics[k], r.ok) for k in KEYS},
-                        "dt": check.get("dt"), "converged": check.get("converged"), "step_check": check}
+                        "dt": check.get("dt"), "converged": check.get("converged"),
+                        "refined_dt": check.get("refined_dt"), "p95_at_refined_dt": r.summary.get("refined", {}).get("p95"),
+                        "step_check": check}
     base = table[labels[0]]
     for label in labels[1:]:
         row = table[label]

@@ -597,8 +597,12 @@ def _cmd_tune(args) -> int:
                 if row.get(f"change_{k}") is not None) + ")"
             print(f"held-out {label}: p95 settling {row['p95_settling_time_2pct']:.3f} s (θ_d band), "
                   f"{row['p95_settling_time_2pct_final']:.3f} s (final-value band), p95 peak |τ| "
-                  f"{row['p95_peak_torque']:.4g} N·m{change}; dt = {row['dt']:g} s, step check "
-                  + ("converged" if row["converged"] else "NOT converged"))
+                  f"{row['p95_peak_torque']:.4g} N·m{change}; dt = {row['dt']:g} s")
+            fine = row["p95_at_refined_dt"]
+            print(f"  at dt = {row['refined_dt']:g} s: p95 settling {fine['settling_time_2pct']:.3f} s (θ_d band), "
+                  f"{fine['settling_time_2pct_final']:.3f} s (final-value band), p95 peak |τ| {fine['peak_torque']:.4g} N·m; "
+                  + ("every plant's figures agree within 2 %" if row["converged"] else
+                     "NOT converged: " + ", ".join(row["step_check"]["failing"] or ["runs not ok"])))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
