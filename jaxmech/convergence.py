@@ -91,7 +91,8 @@ class StepConvergence:
             c, f = np.asarray(self.coarse[k], float), np.asarray(self.fine[k], float)
             finite = np.isfinite(c) & np.isfinite(f) & (RTOL * np.abs(f) >= _floor(k, self.sample_dt))
             if finite.any():
-                d = np.abs(c - f)[finite] / np.maximum(np.abs(f)[finite], 1e-300)
+                c, f = c[finite], f[finite]
+                d = np.abs(c - f) / np.maximum(np.abs(f), 1e-300)
                 diffs[k] = float(np.max(d))
         return max(diffs.items(), key=lambda kv: kv[1]) if diffs else None
 
@@ -118,7 +119,9 @@ class StepConvergence:
                 parts.append(k)
                 continue
             c, f = np.asarray(self.coarse[k], float), np.asarray(self.fine[k], float)
-            i = int(np.nanargmax(np.abs(c - f))) if c.ndim else None
+            with np.errstate(invalid="ignore"):
+                gap = np.where(np.isinf(c) | np.isinf(f), np.where(c == f, 0.0, np.inf), np.abs(c - f))
+            i = int(np.nanargmax(gap)) if c.ndim else None
             c, f = (c, f) if i is None else (c[i], f[i])
             parts.append(f"{k} {float(c):.4g} against {float(f):.4g}")
         return f"NOT converged: {where}: " + "; ".join(parts)

@@ -50,8 +50,10 @@ THIN_LAYER_DT = 2e-4
 dt ≤ 0.88 ms, so the mechanism's 1 ms is beyond RK4's stability limit (the step check flags it); at 2e-4 s
 θ(t) is within 2e-9 rad of RK4 at 2e-5 s."""
 
-ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 2e-6, "toggle": 2e-4}
-"""RK4 step of the robustness and tuning runs [s]: the largest the step check accepts on the drawn plants."""
+ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 1e-6, "toggle": 2e-4}
+"""RK4 step of the robustness and tuning runs [s]: one the step check accepts on every drawn plant.  The
+quick-return's heavier drawn plants (masses +20 %) have a layer mode of 1.39e6 1/s, beyond RK4 at its nominal
+2 µs (the check flags them), so its robustness runs take 1 µs."""
 
 MASS_SPREAD = 0.2
 """Relative spread of every body mass in the robustness study (uniform, ±20 %)."""

@@ -106,8 +106,9 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     tuned = tmp_path / "tuned"
     for name in ("slider_crank", "quick_return", "toggle"):  # gains as `jaxmech tune MECH --out tuned/MECH` writes them
         (tuned / name).mkdir(parents=True)
-        # ε/ᾱ = 0.05 as the paper's: the quick-return's layer stays resolved at its 2 µs (ε/ᾱ = 0.033 needs 0.5 µs)
-        (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.06, "alpha_bar": 1.2,
+        # ε/ᾱ = 0.083, wider than the paper's 0.05: with Λ = 5.5 the quick-return's layer stays resolved at its 2 µs
+        # (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
+        (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.1, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
     rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "4", "--tuned", str(tuned), tmp_path=tmp_path)
     assert rc == 0, err
@@ -134,7 +135,7 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
     assert all(r["draws"] == 4 for r in metrics["robustness"].values())
     assert "## Robustness (Monte Carlo)" in report
-    assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.06, 1.2 | 0.0001 |" in report
+    assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.1, 1.2 | 0.0001 |" in report
     assert all(r["source"].endswith("gains.json") and r["tuned"]["peak_torque"] > r["paper"]["peak_torque"]
                for r in metrics["tuned"].values())  # Λ = 5.5 > 5 raises τ(0) = LᵀLΛ|e0|
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--tuned", str(tmp_path / "missing")]) == 2
