@@ -216,11 +216,17 @@ def test_no_flagged_or_unconverged_iterate_is_returned():
     assert 0 in flagged and res.best_step not in flagged
     check = res.step_check
     assert check["converged"] and check["step"] == res.best_step and check["refined_dt"] == KW["dt"] / 4
-    np.testing.assert_allclose(check["loss_at_dt"], check["loss_at_refined_dt"], rtol=0.02)
-    assert check["loss_at_dt"][0] == pytest.approx(res.history[res.best_step]["loss"], rel=1e-12)
-    # a flagged iterate is ranked after every iterate whose runs ended ok, whatever its loss
+    assert check["loss_at_dt"] == res.history[res.best_step]["loss"]
+    assert check["loss_at_refined_dt"] == pytest.approx(check["loss_at_dt"], rel=0.02)
+    # a flagged iterate is ranked after every iterate whose runs ended ok, whatever its loss; an iterate whose
+    # loss does not hold at dt/4 is rejected for the next
     from tuning.optimize import _checked_best
 
-    history = [{"step": 0, "loss": 0.1, "not_ok": 1, "z": [0.0]}, {"step": 1, "loss": 0.5, "z": [1.0]}]
-    step, z, _ = _checked_best(history, None, lambda dt: (None, lambda z: (jnp.ones(1), jnp.zeros(1, int))), 1e-3)
-    assert step == 1 and float(z[0]) == 1.0
+    def fake(dt, floor_dt=None):  # the "loss at dt/4": z[0] itself, every run ok
+        return (lambda z: (z[0], jnp.zeros(1, int))), None
+
+    history = [{"step": 0, "loss": 0.1, "not_ok": 1, "z": [0.1]}, {"step": 1, "loss": 0.2, "z": [0.3]},
+               {"step": 2, "loss": 0.5, "z": [0.5]}]
+    step, z, check = _checked_best(history, None, fake, 1e-3)
+    assert step == 2 and float(z[0]) == 0.5 and check["converged"]
+    assert [r["step"] for r in check["rejected"]] == [1]  # 0.2 at dt against 0.3 at dt/4

@@ -16,10 +16,11 @@ exact gradient describes the loss's trend at the scale of an optimiser step
 
 Every reported iterate holds at a finer step: the training plants' runs must end ok (a run
 flagged for an unstable step, :mod:`jaxmech.stability`, describes the integrator; such iterates
-are counted in ``history[i]["not_ok"]`` and never returned), and the returned iterate's
-per-plant losses at ``dt / 4`` must agree with those at ``dt`` within 2 %
-(:data:`jaxmech.convergence.RTOL`; ``TuneResult.step_check``); an iterate that fails is rejected
-for the next best, at most :data:`STEP_CHECK_CANDIDATES` of them.
+are counted in ``history[i]["not_ok"]`` and ranked after every unflagged one), and the returned
+iterate's training loss at ``dt / 4`` (the same plants and law) must agree with its loss at ``dt``
+within 2 % (:data:`jaxmech.convergence.RTOL`; ``TuneResult.step_check``); an iterate that fails is
+rejected for the next best, at most :data:`STEP_CHECK_CANDIDATES` of them (if none passes, the best
+is returned with ``step_check["converged"] = False``).
 
 Checkpoints (``checkpoint.json``: iterate, optimiser state, history, configuration) are
 written atomically every ``checkpoint_every`` steps and on Ctrl-C; ``resume=True``
@@ -376,29 +377,33 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
 
 
 def _checked_best(history, z_last, make_checked_loss, dt):
-    """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose per-plant
-    losses at ``dt / 4`` agree with those at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
+    """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose loss at
+    ``dt / 4`` agrees with its loss at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
     :data:`STEP_CHECK_CANDIDATES` best; the best of them, marked not converged, when none does.
 
-    Candidates are the iterates at the final ``ε`` (no continuation factor); without history, the initial one.
+    Candidates are the iterates at the final ``ε`` (no continuation factor; their loss at ``dt`` is in
+    the history); without history, the initial one.  One compilation: the loss at ``dt / 4``.
     """
     final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
     ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
-    candidates = [(h["step"], jnp.asarray(h["z"])) for h in ranked] or [(None, z_last)]
     refined_dt = dt / convergence.REFINE
-    at_dt = jax.jit(make_checked_loss(dt=dt)[1])
-    at_refined = jax.jit(make_checked_loss(dt=refined_dt, floor_dt=dt)[1])  # the same law, a quarter of the step
+    at_refined = jax.jit(make_checked_loss(dt=refined_dt, floor_dt=dt)[0])  # the same law, a quarter of the step
+    if ranked:
+        candidates = [(h["step"], jnp.asarray(h["z"]), h["loss"], h.get("not_ok", 0)) for h in ranked]
+    else:
+        value, status = jax.jit(make_checked_loss(dt=dt)[0])(z_last)
+        candidates = [(None, z_last, float(value), int(np.sum(np.asarray(status) != jm.Status.OK)))]
     rejected = []
-    for step, z in candidates:
-        (coarse, status), (fine, _) = at_dt(z), at_refined(z)
-        coarse, fine, status = np.asarray(coarse), np.asarray(fine), np.asarray(status)
-        close = np.abs(coarse - fine) <= convergence.RTOL * np.maximum(np.abs(fine), STEP_CHECK_LOSS_FLOOR)
-        record = {"step": step, "dt": dt, "refined_dt": refined_dt, "loss_at_dt": coarse.tolist(),
-                  "loss_at_refined_dt": fine.tolist(), "not_ok": int(np.sum(status != jm.Status.OK))}
-        if close.all() and record["not_ok"] == 0:
+    for step, z, coarse, not_ok in candidates:
+        fine, status = at_refined(z)
+        fine = float(fine)
+        not_ok_fine = int(np.sum(np.asarray(status) != jm.Status.OK))
+        record = {"step": step, "dt": dt, "refined_dt": refined_dt, "loss_at_dt": coarse, "loss_at_refined_dt": fine,
+                  "not_ok": not_ok + not_ok_fine}
+        if abs(coarse - fine) <= convergence.RTOL * max(abs(fine), STEP_CHECK_LOSS_FLOOR) and record["not_ok"] == 0:
             return step, z, {**record, "converged": True, "rejected": rejected}
         rejected.append(record)
-    step, z = candidates[0]
+    step, z = candidates[0][:2]
     return step, z, {**rejected[0], "converged": False, "rejected": rejected[1:]}
 
 
