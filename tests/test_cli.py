@@ -110,7 +110,8 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
         # (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
         (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.1, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
-    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "4", "--tuned", str(tuned), tmp_path=tmp_path)
+    # two draws: the quick-return's robustness runs (1 µs) and their checks at dt/4 dominate this test
+    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "2", "--tuned", str(tuned), tmp_path=tmp_path)
     assert rc == 0, err
     assert "[5/5]" in err  # progress
     for k in (5, 6, 7, 8, 9, 10, 11):
@@ -133,7 +134,9 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
     friction = next(c["measured"] for c in metrics["claims"] if c["claim"].startswith("Toggle: τ almost identical"))
     assert re.search(r"= 1\.3[6-8] % of max", friction), friction
     assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
-    assert all(r["draws"] == 4 for r in metrics["robustness"].values())
+    assert all(r["draws"] == 2 and r["step_check"]["converged"] for r in metrics["robustness"].values())
+    assert all(c["step_check"]["converged"] for c in metrics["cases"].values())  # every claim's figures hold at dt/4
+    assert "| at dt/4 |" in report
     assert "## Robustness (Monte Carlo)" in report
     assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.1, 1.2 | 0.0001 |" in report
     assert all(r["source"].endswith("gains.json") and r["tuned"]["peak_torque"] > r["paper"]["peak_torque"]

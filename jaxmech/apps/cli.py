@@ -329,12 +329,12 @@ def _cmd_models(args) -> int:
 
 def _cmd_simulate(args) -> int:
     from .. import metrics
+    from ..convergence import REFINE, compare
     from ..io import write_json, write_npz
     from ..kinematics import check_assembly
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
-    from ..convergence import REFINE, compare
     from ..simulate import check_gains, simulate
     from .plotting import panel_figure
 
