@@ -33,12 +33,14 @@ def test_layer_ratio_is_the_feedforward_torque_squared_over_the_inertia():
     ref = jm.quintic(4.712, 5.76, 0.4)
     g = jm.Gains(Lambda=7.0, eps=0.03, alpha_bar=2.0)
     n = MECH.geometry.n_dependent + MECH.dof
+    # compiled once for the three times (op by op each call is hundreds of dispatches)
+    accel = jax.jit(lambda q, qd, tau: jm.forward_dynamics(MECH, q, qd, jnp.zeros(n).at[-1].set(tau))[0])
+    rate_of = jax.jit(switching_rate)
     for t in (0.05, 0.13, 0.3):
         q, qd, qdd, _ = jm.reference.evaluate(ref, t)
-        acc = lambda tau: jm.forward_dynamics(MECH, q, qd, jnp.zeros(n).at[-1].set(tau))[0]  # noqa: E731
-        a0, a1 = acc(0.0), acc(1.0)
+        a0, a1 = accel(q, qd, 0.0), accel(q, qd, 1.0)
         tau_ff, inertia = (qdd[0] - a0) / (a1 - a0), 1.0 / (a1 - a0)
-        ratio, rate = switching_rate(MECH, g, ref, t, q, qd)
+        ratio, rate = rate_of(MECH, g, ref, t, q, qd)
         np.testing.assert_allclose(ratio, tau_ff**2 / inertia, rtol=1e-10)
         np.testing.assert_allclose(rate, 2.0 * ratio / 0.03, rtol=1e-12)
 
@@ -46,7 +48,8 @@ def test_layer_ratio_is_the_feedforward_torque_squared_over_the_inertia():
 def test_reference_floor_bounds_the_layer_rate_and_follows_the_move():
     dt = 1e-3
     slow, fast = jm.quintic(4.712, 5.76, 0.5, 15.0), jm.quintic(4.712, 5.76, 0.3, 15.0)
-    rho_slow, rho_fast = float(reference_floor(MECH, slow, dt)), float(reference_floor(MECH, fast, dt))
+    floor = jax.jit(reference_floor)  # one compilation for both moves (op by op: thousands of dispatches)
+    rho_slow, rho_fast = float(floor(MECH, slow, dt)), float(floor(MECH, fast, dt))
     assert rho_fast > 4.0 * rho_slow  # (LᵀY1)² grows like 1/T⁴ with the move's accelerations
     # ε = ρ ᾱ keeps r_sw dt ≤ κ along a run that tracks the move (with margin for the tracking error)
     gains = jm.Gains(Lambda=8.0, K=20.0, eps=rho_fast * 2.0, alpha_bar=2.0)
@@ -58,7 +61,7 @@ def test_reference_floor_bounds_the_layer_rate_and_follows_the_move():
     on_run = layer_floor(MECH, gains, fast, 4.712, dt, 0.6)
     assert 0.7 * rho_fast < on_run < 1.1 * rho_fast
     # differentiable in the move time
-    d = jax.grad(lambda T: reference_floor(MECH, jm.quintic(4.712, 5.76, T, 15.0), dt))(0.3)
+    d = jax.jit(jax.grad(lambda T: reference_floor(MECH, jm.quintic(4.712, 5.76, T, 15.0), dt)))(0.3)
     assert float(d) < 0
 
 
