@@ -30,8 +30,12 @@ def test_gradients_match_central_differences(name):
         lam = jm.multipliers(plant, q, qd, U)
         return qdd + jnp.sum(jnp.sin(lam))
 
-    grads = jax.jit(jax.grad(out, argnums=(0, 1, 2)))(mech, q0, qd0)
-    f = jax.jit(out)
+    value_and_grad = jax.jit(jax.value_and_grad(out, argnums=(0, 1, 2)))  # one compilation: gradients and the
+    grads = value_and_grad(mech, q0, qd0)[1]  # values of the central differences
+
+    def f(*args):
+        return value_and_grad(*args)[0]
+
     for key in (PARAM[name], MASS[name]):
         h = 1e-6 * abs(float(mech.params[key]))
         fd = _central(lambda x: f(mech.with_params(**{key: x}), q0, qd0), mech.params[key], h)
@@ -56,9 +60,13 @@ def test_newton_dependent_matches_closed_form_and_its_derivative():
     def p_closed(theta, b):
         return geo.dependent(jnp.array([theta]), {**p, "b": b})
 
+    # compiled once for the four angles (op by op each Newton solve and its derivative is a new trace)
+    newton, closed = jax.jit(p_newton), jax.jit(p_closed)
+    d_newton = [jax.jit(jax.jacfwd(p_newton, argnums=arg)) for arg in (0, 1)]
+    d_closed = [jax.jit(jax.jacfwd(p_closed, argnums=arg)) for arg in (0, 1)]
     for theta in (0.0, 1.0, 2.5, 4.0):
-        np.testing.assert_allclose(p_newton(theta, p["b"]), p_closed(theta, p["b"]), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(newton(theta, p["b"]), closed(theta, p["b"]), rtol=0, atol=1e-14)
         for arg in (0, 1):
-            jn = jax.jacfwd(p_newton, argnums=arg)(theta, p["b"])
-            jc = jax.jacfwd(p_closed, argnums=arg)(theta, p["b"])
+            jn = d_newton[arg](theta, p["b"])
+            jc = d_closed[arg](theta, p["b"])
             np.testing.assert_allclose(jn, jc, rtol=1e-10, atol=1e-12)
