@@ -101,7 +101,7 @@ def test_help_explains_units():
         assert text in out
 
 
-def test_reproduce_writes_figures_metrics_and_report(tmp_path):
+def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
     out = tmp_path / "rep"
     tuned = tmp_path / "tuned"
     for name in ("slider_crank", "quick_return", "toggle"):  # gains as `jaxmech tune MECH --out tuned/MECH` writes them
@@ -110,8 +110,10 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path):
         # (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
         (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.1, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
-    # two draws: the quick-return's robustness runs (1 µs) and their checks at dt/4 dominate this test
-    rc, _, err = run_cli("reproduce", "--out", str(out), "--draws", "2", "--tuned", str(tuned), tmp_path=tmp_path)
+    # two draws: the quick-return's robustness runs (1 µs) and their checks at dt/4 dominate this test.  In-process
+    # (the command line's own process is tested by test_help_explains_units): no second start-up of jax
+    rc = main(["reproduce", "--out", str(out), "--draws", "2", "--tuned", str(tuned)])
+    err = capsys.readouterr().err
     assert rc == 0, err
     assert "[5/5]" in err  # progress
     for k in (5, 6, 7, 8, 9, 10, 11):
