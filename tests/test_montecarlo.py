@@ -18,7 +18,9 @@ MECH = jm.mechanism("slider_crank")
 GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
 REF = jm.setpoint(5.76, 15.0)
 SPREAD = jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5), q0=0.01)
-KW = dict(t_final=0.6, dt=1e-3, save_dt=0.01)
+# step_check=0: the re-run of samples at dt/4 (a second compilation per study) is tested in test_convergence.py and by
+# the command line below; these tests are about the samples, their layout and statistics, which it does not change
+KW = dict(t_final=0.6, dt=1e-3, save_dt=0.01, step_check=0)
 
 
 def _same(a, b):
@@ -86,21 +88,21 @@ def test_failures_are_isolated_and_reported():
 
 
 def test_resume_after_interruption(tmp_path):
-    out = tmp_path / "study"
-    full = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=1, chunk_size=4, out_dir=out, **KW)
+    out = tmp_path / "study"  # chunks of 5 (the shape of the chunk-size test above), the last one partial
+    full = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)
     chunks = sorted((out / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == 4
     chunks[-1].unlink()  # as if the run had been killed during the last chunk
     chunks[1].unlink()
     kept = chunks[0].stat().st_mtime_ns
-    resumed = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=1, chunk_size=4, out_dir=out, **KW)
+    resumed = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)
     _same(full, resumed)
     assert chunks[0].stat().st_mtime_ns == kept  # finished chunks were read, not recomputed
     with pytest.raises(ValueError, match="holds a different study"):
-        jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=2, chunk_size=4, out_dir=out, **KW)
+        jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=2, chunk_size=5, out_dir=out, **KW)
     (out / "manifest.json").write_text("{not json")
     with pytest.raises(ValueError, match="manifest.json is unreadable"):
-        jm.monte_carlo(MECH, GAINS, REF, SPREAD, 15, seed=1, chunk_size=4, out_dir=out, **KW)
+        jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)
 
 
 def _mean(v):
@@ -145,7 +147,7 @@ def test_statistics_on_a_hand_computed_case():
 
 def test_statistics_of_a_run_follow_the_definitions():
     """A real study: its summary against the definitions written out in plain Python (no numpy)."""
-    res = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 20, seed=5, **KW)
+    res = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 20, seed=5, chunk_size=12, **KW)  # the chunk shape of the tests above
     assert res.summary["ok"] == int(res.ok.sum()) > 10
     for k in ("overshoot", "settling_time_5pct_final", "force_error_final", "peak_torque"):
         v = [float(x) for x, ok in zip(res.metrics[k], res.ok) if ok and math.isfinite(x)]
