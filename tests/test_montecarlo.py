@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import jaxmech as jm
+from jaxmech.apps.cli import main
 
 MECH = jm.mechanism("slider_crank")
 GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.05)
@@ -215,7 +216,7 @@ def _run_and_kill_after_a_chunk(args, out, env, log):
     return p.returncode
 
 
-def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path):
+def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path, capsys):
     """Killed (SIGKILL) after a few chunks, the same command resumes: finished chunks are reused, not rewritten,
     and the result is that of an uninterrupted in-process study."""
     env = {**os.environ, "JAXMECH_CACHE_DIR": str(tmp_path / "cache")}
@@ -243,9 +244,11 @@ def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["samples"] == n and summary["devices"] >= 1
 
-    # the same study in-process, uninterrupted (one chunk, one device; the defaults the CLI documents)
+    # the same study in-process, uninterrupted (one chunk, one device; the defaults the CLI documents; the samples
+    # compared here do not depend on the dt/4 re-run, which the command itself did)
     whole = jm.monte_carlo(MECH, jm.Gains(), jm.setpoint(MECH.geometry.q_target, 15.0),
-                           jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5)), n, seed=0, t_final=0.5)
+                           jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5)), n, seed=0, t_final=0.5,
+                           step_check=0)
     with np.load(out / "samples.npz") as got:
         np.testing.assert_array_equal(got["index"], np.arange(n))
         np.testing.assert_array_equal(got["status"], whole.status)
@@ -260,6 +263,8 @@ def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path):
             np.testing.assert_allclose(got["metric_" + k], v, rtol=0, atol=1e-12, equal_nan=True)
     assert summary["ok"] == whole.summary["ok"] == n
 
-    bad = subprocess.run(args[:-4] + ["--spread", "m2=-1", "--out", str(tmp_path / "x")], capture_output=True,
-                         text=True, timeout=600, env=env)
-    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "jaxmech: error:" in bad.stderr
+    # a bad spread: one line, exit status 2 (in-process: the command's process was started twice above)
+    capsys.readouterr()
+    assert main(args[3:-4] + ["--spread", "m2=-1", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxmech: error:") and not (tmp_path / "x").exists()
