@@ -19,6 +19,12 @@ BOUNDS = gp.check(NAMES, None)
 KW = dict(t_final=0.4, dt=1e-3)
 
 
+def _jacfwd_and_value(loss):
+    """``z -> (∂loss/∂z, loss(z))`` jitted: the forward-mode gradient and the values the central differences need,
+    from one compilation (jacfwd computes the primal anyway)."""
+    return jax.jit(jax.jacfwd(lambda z: (lambda v: (v, v))(loss(z)), has_aux=True))
+
+
 def test_gradients_match_central_differences():
     spread = jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5))
     draws = jm.montecarlo.draw_samples(MECH, spread, 0, np.arange(3))
@@ -27,9 +33,13 @@ def test_gradients_match_central_differences():
     batch = {"params": draws["params"], "mu": draws["mu"]}
     loss, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, **KW)
     loss_ck, _ = make_loss(MECH, obj, REF, NAMES, BOUNDS, jm.Gains(), batch, friction=True, checkpoint=True, **KW)
-    g_fwd = jax.jit(jax.jacfwd(loss))(z0)
+    jacfwd_and_value = _jacfwd_and_value(loss)
+    g_fwd = jacfwd_and_value(z0)[0]
     g_rev = jax.jit(jax.grad(loss_ck))(z0)  # reverse mode through the checkpointed scan
-    f = jax.jit(loss)
+
+    def f(z):
+        return jacfwd_and_value(z)[1]
+
     h = 1e-5
     fd = np.array([(f(z0 + h * e) - f(z0 - h * e)) / (2 * h) for e in np.eye(3)])
     np.testing.assert_allclose(g_fwd, fd, rtol=1e-5, atol=1e-8)
@@ -50,8 +60,12 @@ def test_move_time_shapes_the_reference_and_its_gradient_is_exact():
         gp.to_reference(z0, names, bounds, jm.reference.quintic(4.712, 5.76, 1.0), jnp.array([4.712]))
     obj = Objective(weights={"settling": 1.0, "itse": 1.0, "effort": 1e-2})
     loss, _ = make_loss(MECH, obj, REF, names, bounds, jm.Gains(eps=0.5), {"params": {}, "mu": jnp.zeros(1)}, **KW)
-    g = jax.jit(jax.jacfwd(loss))(z0)
-    f = jax.jit(loss)
+    jacfwd_and_value = _jacfwd_and_value(loss)
+    g = jacfwd_and_value(z0)[0]
+
+    def f(z):
+        return jacfwd_and_value(z)[1]
+
     h = 1e-5
     fd = np.array([(f(z0 + h * e) - f(z0 - h * e)) / (2 * h) for e in np.eye(2)])
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)
