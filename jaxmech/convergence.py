@@ -67,7 +67,8 @@ class StepConvergence:
 
     ``coarse``/``fine``: ``{metric: value}`` (floats for one run; lists, one per checked sample, for a
     batch).  ``failing``: the metrics outside tolerance (for a batch: on any checked sample).
-    ``unresolved``: the run at ``dt`` did not end ok (e.g. an unstable step), which fails the check.
+    ``unresolved``: how many of the runs that had to end ok did not (e.g. an unstable step at ``dt``); any fails
+    the check.
     """
 
     dt: float
@@ -105,7 +106,8 @@ class StepConvergence:
                 "at_dt": _jsonable(self.coarse), "at_refined_dt": _jsonable(self.fine)}
 
     def message(self) -> str:
-        """One line: ``"converged: the figures at dt = 0.001 s agree with dt = 0.00025 s within 2 % (…)"`` or what fails."""
+        """One line: ``"converged: dt = 0.001 s against dt = 0.00025 s agree within 2 %; largest difference …"``, or
+        ``"NOT converged: …"`` with each failing figure at both steps."""
         where = f"dt = {self.dt:g} s against dt = {self.refined_dt:g} s"
         if self.converged:
             worst = self.worst()
