@@ -78,8 +78,10 @@ def test_usage_errors_are_one_line_too(capsys):
 
 def test_failed_simulation_exits_1_and_keeps_data(tmp_path):
     out = tmp_path / "fail"
+    # fails at t = 0.335 s; a 0.5 s horizon at a given step (the step suggested for this plant is 2 µs: 5e6 steps over
+    # the default 2 s with its dt/4 re-run; the suggested step is tested above)
     rc = main(["simulate", "slider_crank", "--param", "r=0.22", "--param", "l=0.21", "--q0", "0.5", "--target", "1.6",
-               "--out", str(out)])
+               "--t-final", "0.5", "--dt", "1e-4", "--out", str(out)])
     assert rc == 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"].startswith("non-finite at t =") or summary["status"].startswith("singular at t =")
