@@ -58,7 +58,8 @@ SAME_MAP_TOL = 1e-10  # engine against the reference's RK4 at the same dt (measu
 
 def run_engine(plant, controller, gains, reference, q0, qd0, t_final, dt, loads, save_every, step_check=False):
     """The one call of ``jm.simulate`` in this file.  These tests compare discrete maps and their limit, so the
-    step check is off by default (the quick-return's dt = 2e-4 s is flagged by it: see the test below)."""
+    step check is off by default (the quick-return's dt = 2e-4 s is flagged by it: see the test below; the check
+    only records the flag, the run goes on with the same states)."""
     return jm.simulate(plant, gains, reference, q0, qd0, t_final, dt, controller=controller, loads=loads,
                        save_every=save_every, step_check=step_check)
 
@@ -82,9 +83,17 @@ def reference_loop(name, plant=None, controller=None, load=None, friction=True):
                            friction=ref.Friction(**FRICTION) if friction else None)
 
 
+FLAGGED = {"quick_return"}
+"""Cases whose own step the check flags: their engine run is the checked one (the flag test's, one compilation), which
+is the same discrete map."""
+
+
 @functools.lru_cache(maxsize=None)
 def engine_run(name, dt=None, save_every=None, step_check=False):
-    """The engine's run of a case (at the case's dt, or at ``dt`` saving every ``save_every`` steps)."""
+    """The engine's run of a case (at the case's dt, or at ``dt`` saving every ``save_every`` steps): status ok, or for
+    a case of FLAGGED at its own step, checked and flagged unstable step."""
+    flagged = name in FLAGGED and dt is None
+    step_check = step_check or flagged
     case, (p, c) = CASES[name], models(name)
     nominal = jm.mechanism(name)
     plant = nominal.with_params(**p)
@@ -93,18 +102,17 @@ def engine_run(name, dt=None, save_every=None, step_check=False):
                       [nominal.geometry.q0[0]], [case["qd0"]], case["t_final"], dt or case["dt"],
                       jm.Loads(slider_force=jnp.asarray(case["load"], float), **FRICTION),
                       save_every or case["save_every"], step_check=step_check)
-    assert traj.status_message() == "ok"
+    if flagged:
+        assert int(traj.status) == jm.Status.UNSTABLE_STEP, traj.status_message()
+    else:
+        assert traj.status_message() == "ok"
     return traj
 
 
 def test_engine_flags_the_unresolved_boundary_layer():
     """The quick-return case's RK4 step (2e-4 s) is beyond the limit of its boundary layer's mode: status unstable step."""
-    case, (p, c) = CASES["quick_return"], models("quick_return")
-    nominal = jm.mechanism("quick_return")
-    traj = run_engine(nominal.with_params(**p), nominal.with_params(**c), jm.Gains(**GAINS),
-                      jm.setpoint(nominal.geometry.q_target[0], LAMBDA_D), [nominal.geometry.q0[0]], [case["qd0"]],
-                      case["t_final"], case["dt"], jm.Loads(slider_force=jnp.asarray(case["load"], float), **FRICTION),
-                      case["save_every"], step_check=True)
+    case = CASES["quick_return"]
+    traj = engine_run("quick_return")  # checked (FLAGGED): the run the discrete-map test compares
     assert int(traj.status) == jm.Status.UNSTABLE_STEP, traj.status_message()
     assert float(traj.status_rate) * case["dt"] > 2.785 and float(traj.safe_dt) < case["dt"]
 
