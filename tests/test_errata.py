@@ -88,9 +88,10 @@ def test_eq54_corrected_rows(rng):
     """
     mech = jm.mechanism("toggle")
     p = {k: float(v) for k, v in mech.params.items()}
+    terms = jax.jit(jm.model_terms)  # compiled once for the eight states (op by op: hundreds of dispatches each)
     for _ in range(8):
         q, qd = rng.uniform(4.7, 5.8, 1), rng.normal(size=1)
-        t = jm.model_terms(mech, q, qd)
+        t = terms(mech, q, qd)
         ML = np.asarray(t.M @ t.L)[:, 0]
         N1 = np.asarray(t.M @ t.Ld + t.Nc @ t.L)[:, 0]
         P = paper_models.toggle(q[0], qd[0], p)
@@ -118,13 +119,17 @@ def test_toggle_f2_uses_lambda1():
 
 def test_desired_regressor_is_eq37():
     """For a constant set-point Eq. (37)'s Y1 is N_G/α (zero for the quick-return): U = (N_G/α)φ − L s1."""
+    @jax.jit  # compiled (op by op the terms and the law are hundreds of dispatches)
+    def terms_and_law(mech, gains, q, qd, qdes):
+        t = model_terms(mech, q, qd)
+        return t, jm.control(mech, t, gains, q, qd, qdes, jnp.zeros(1), jnp.zeros(1), 15.0, 0.0, regressor="desired")
+
     for name in ("slider_crank", "quick_return"):
         mech = jm.mechanism(name)
         q, qd = jnp.array([5.0 if name == "slider_crank" else 3.5]), jnp.array([0.7])
-        t = model_terms(mech, q, qd)
         gains = jm.Gains(Lambda=5.0, K=0.0, eps=0.05, alpha=2.0)
         qdes = jnp.array([5.76 if name == "slider_crank" else 4.712])
-        out = jm.control(mech, t, gains, q, qd, qdes, jnp.zeros(1), jnp.zeros(1), 15.0, 0.0, regressor="desired")
+        t, out = terms_and_law(mech, gains, q, qd, qdes)
         Y1 = t.gravity / 2.0
         s1 = qd + 5.0 * (q - qdes)
         phi = -np.clip(float(s1 @ (t.L.T @ Y1)) / 0.05, -1, 1)
