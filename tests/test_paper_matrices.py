@@ -100,7 +100,7 @@ def test_matrices_equal_negated_print(name, rng):
     M = jax.jit(jax.vmap(lambda Q: jm.mass_matrix(mech, Q)))(Qs)
     Nc = jax.jit(jax.vmap(lambda Q, Qd: jm.coriolis_matrix(mech, Q, Qd)))(Qs, Qds)
     NG = jax.jit(jax.vmap(lambda Q: jm.gravity_vector(mech, Q)))(Qs)
-    QA = jax.vmap(lambda Q: jax.vmap(lambda e: jm.applied_force(mech, Q, e))(jnp.eye(len(mech.geometry.sliders))))(Qs)
+    QA = jax.jit(jax.vmap(lambda Q: jax.vmap(lambda e: jm.applied_force(mech, Q, e))(jnp.eye(len(mech.geometry.sliders)))))(Qs)
     for i in range(N_STATES):
         Mp, Ncp, NGp, QAp = PRINTED[name](Qs[i], Qds[i], p)
         _close(np.asarray(M[i]), -Mp)
@@ -159,9 +159,9 @@ def test_velocity_map_closed_forms(name, rng):
     mech = jm.mechanism(name)
     p = {k: float(v) for k, v in mech.params.items()}
     q, qd = random_states(name, rng, N_STATES)
-    Qs = np.asarray(jax.vmap(lambda qi: jm.full_coordinates(mech, qi))(q))
-    Ls = np.asarray(jax.vmap(lambda qi: jm.velocity_map(mech, qi))(q))[:, :, 0]
-    Lds = np.asarray(jax.vmap(lambda qi, qdi: jm.velocity_map_rate(mech, qi, qdi))(q, qd))[:, :, 0]
+    Qs = np.asarray(jax.jit(jax.vmap(lambda qi: jm.full_coordinates(mech, qi)))(q))  # compiled, not op by op
+    Ls = np.asarray(jax.jit(jax.vmap(lambda qi: jm.velocity_map(mech, qi)))(q))[:, :, 0]
+    Lds = np.asarray(jax.jit(jax.vmap(lambda qi, qdi: jm.velocity_map_rate(mech, qi, qdi)))(q, qd))[:, :, 0]
     for Q, L, Ld, qdi in zip(Qs, Ls, Lds, qd):
         Lp, Ldp = printed_L(name, Q, L * qdi[0], p)
         np.testing.assert_allclose(L, Lp, rtol=1e-11, atol=1e-13)
