@@ -67,8 +67,9 @@ def test_multiplier_difference_formula(name, rng):
 def test_slider_crank_at_rest_numbers():
     """docs/theory.md ("What λ means"): at rest at θ = 3π/2 with U = 0, λ_guide = −23.446 N, λ_paper = +5.788 N."""
     q, zero = jnp.array([1.5 * np.pi]), jnp.zeros(1)
-    lam_p = jm.multipliers(jm.mechanism("slider_crank"), q, zero, jnp.zeros(2))
-    lam_g = jm.multipliers(jm.mechanism("slider_crank", "guide"), q, zero, jnp.zeros(2))
+    multipliers = jax.jit(jm.multipliers)  # compiled (op by op: hundreds of dispatches)
+    lam_p = multipliers(jm.mechanism("slider_crank"), q, zero, jnp.zeros(2))
+    lam_g = multipliers(jm.mechanism("slider_crank", "guide"), q, zero, jnp.zeros(2))
     assert abs(float(lam_p[0]) - 5.788) < 5e-4
     assert abs(float(lam_g[0]) + 23.446) < 5e-4
     # the guide carries the slider's weight and half the rod's
