@@ -163,8 +163,12 @@ def test_schedule_gradients_match_central_differences():
     loss, _ = make_loss(MECH, obj, REF, names, b, jm.Gains(eps=0.5), {"params": {}, "mu": jnp.zeros(1)}, t_final=0.4,
                         dt=1e-3, move_time=0.3137)
     z0 = gp.from_gains(jm.Gains(eps=0.5), names, b) + 0.1 * jnp.sin(jnp.arange(12.0))
-    g = jax.jit(jax.grad(loss))(z0)
-    f = jax.jit(loss)
+    value_and_grad = jax.jit(jax.value_and_grad(loss))  # one compilation: the gradient and the central differences' values
+    g = value_and_grad(z0)[1]
+
+    def f(z):
+        return value_and_grad(z)[0]
+
     h = 1e-5
     fd = np.array([(f(z0 + h * e) - f(z0 - h * e)) / (2 * h) for e in np.eye(12)])
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-9)
