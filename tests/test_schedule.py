@@ -97,6 +97,7 @@ def test_scheduled_lambda_gives_the_exact_reference_acceleration():
         rhs = terms.L.T @ (Y1 - N1 @ qr_dot(t) - terms.gravity)
         return jnp.linalg.solve(terms.A, rhs)
 
+    qr_dot, law_qr_ddot = jax.jit(qr_dot), jax.jit(law_qr_ddot)  # compiled (op by op: hundreds of dispatches each)
     for t in (0.1, 0.35, 0.6):
         numeric = (qr_dot(t + 1e-6) - qr_dot(t - 1e-6)) / 2e-6
         np.testing.assert_allclose(law_qr_ddot(t), numeric, rtol=1e-6)
