@@ -57,28 +57,97 @@ def native_transcendentals():
 
 
 def scalarize(fun):
-    """``fun`` with its arithmetic unrolled to scalars (see the module docstring); same signature and values."""
+    """``fun`` with its arithmetic unrolled to scalars (see the module docstring); same signature and values.
+
+    On traced arguments (under ``jit``, ``vmap``, ``grad``) the scalar program is made once per function,
+    argument structure and abstract values, kept in :data:`_PROGRAMS` as a jitted function, and called after
+    that (one equation in the caller's trace, which XLA inlines): the four stages of an RK4 step share one interpretation, and so do the
+    traces of runs that differ only in what ``jit`` treats as static outside ``fun`` (horizon, decimation).
+    A ``fun`` that closes over values, and calls with concrete arguments (whose values the interpreter
+    folds in), are interpreted every time.
+    """
 
     def wrapped(*args):
         flat, in_tree = jax.tree_util.tree_flatten(args)
         flat = [jnp.asarray(x) for x in flat]
-
-        def flat_fun(*xs):
-            return fun(*jax.tree_util.tree_unflatten(in_tree, list(xs)))
-
-        closed, out_shape = jax.make_jaxpr(flat_fun, return_shape=True)(*flat)
-        out_tree = jax.tree_util.tree_structure(out_shape)
-        outer = getattr(_local, "cache", None)
-        _local.cache = {}
-        try:
-            outs = _eval_jaxpr(closed.jaxpr, closed.consts, [_to_scalars(x) for x in flat])
-        except Unsupported:
+        key = _program_key(fun, in_tree, flat)
+        if key is None:
+            outs, out_tree = _interpret(fun, in_tree, flat)
+            if outs is None:
+                return fun(*args)
+            return jax.tree_util.tree_unflatten(out_tree, outs)
+        program = _PROGRAMS.get(key)
+        if program is None:
+            program = _record(fun, in_tree, flat)
+            if len(_PROGRAMS) >= _MAX_PROGRAMS:
+                del _PROGRAMS[next(iter(_PROGRAMS))]
+            _PROGRAMS[key] = program
+        call, out_tree = program
+        if call is None:  # Unsupported
             return fun(*args)
-        finally:
-            _local.cache = outer
-        return jax.tree_util.tree_unflatten(out_tree, [_from_scalars(o, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)])
+        return jax.tree_util.tree_unflatten(out_tree, call(*flat))
 
     return wrapped
+
+
+_PROGRAMS: dict = {}
+"""The scalar programs :func:`scalarize` made: ``(fun, argument tree, abstract values, native) -> (the scalar
+operations as a jitted function of the flat arguments, output tree)``, ``(None, None)`` where the interpreter met a primitive it has no rule
+for.  At most :data:`_MAX_PROGRAMS`, the oldest dropped first."""
+
+_MAX_PROGRAMS = 256
+
+
+def _program_key(fun, in_tree, flat):
+    """The memo key of a call, or ``None`` when it is not memoised: a concrete argument, a closure, or an
+    unhashable piece of static structure."""
+    if getattr(fun, "__closure__", None) or not all(isinstance(x, jax.core.Tracer) for x in flat):
+        return None
+    key = (fun, in_tree, tuple(jax.typeof(x) for x in flat), getattr(_local, "native", False))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+def _interpret(fun, in_tree, flat):
+    """``(scalar outputs as arrays, output tree)`` of ``fun`` interpreted on ``flat``; ``(None, None)`` if unsupported."""
+
+    def flat_fun(*xs):
+        return fun(*jax.tree_util.tree_unflatten(in_tree, list(xs)))
+
+    closed, out_shape = jax.make_jaxpr(flat_fun, return_shape=True)(*flat)
+    outer = getattr(_local, "cache", None)
+    _local.cache = {}
+    try:
+        outs = _eval_jaxpr(closed.jaxpr, closed.consts, [_to_scalars(x) for x in flat])
+    except Unsupported:
+        return None, None
+    finally:
+        _local.cache = outer
+    return ([_from_scalars(o, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)],
+            jax.tree_util.tree_structure(out_shape))
+
+
+def _record(fun, in_tree, flat):
+    """``(jitted program, output tree)``: :func:`_interpret` traced on abstract arguments shaped like ``flat``."""
+    trees = []
+
+    def program(*xs):
+        outs, out_tree = _interpret(fun, in_tree, list(xs))
+        if outs is None:
+            raise Unsupported
+        trees.append(out_tree)
+        return outs
+
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=jax.typeof(x).weak_type) for x in flat]
+    try:
+        closed = jax.make_jaxpr(program)(*specs)
+    except Unsupported:
+        return None, None
+    # one call in the caller's trace (its jaxpr traced once, its transformations cached by JAX); XLA inlines it
+    return jax.jit(jex_core.jaxpr_as_fun(closed)), trees[0]
 
 
 # ---------------------------------------------------------------------------------------
@@ -170,6 +239,9 @@ def _apply_new(prim, params, args, dtype):
     """One scalar operation, with constants folded and trivial products skipped."""
     name = prim.name
     if all(_is_const(a) for a in args):
+        folded = _fold_on_host(name, params, args, dtype)
+        if folded is not None:
+            return folded
         with jax.ensure_compile_time_eval():
             consts = [jnp.asarray(a) for a in args]
             value = _LAX[name](*consts) if params is None else prim.bind(*consts, **params)
@@ -243,6 +315,29 @@ def _apply_new(prim, params, args, dtype):
     if params is None:  # an operation of this module's own (not a jaxpr equation)
         return _made(name, args, _LAX[name](*operands))
     return _made(name, args, prim.bind(*operands, **params))
+
+
+_HOST_FOLD = {"add": np.add, "add_any": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide,
+              "neg": np.negative, "sqrt": np.sqrt, "abs": np.abs, "eq": np.equal, "ne": np.not_equal, "lt": np.less,
+              "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal}
+"""Operations on floating-point constants that numpy rounds as XLA does (IEEE 754, correctly rounded), folded without
+compiling a one-operation XLA program for each."""
+
+
+def _fold_on_host(name, params, args, dtype):
+    """The value of ``name(*args)`` on float constants computed by numpy, or ``None`` (then XLA folds it): only for
+    :data:`_HOST_FOLD`, without parameters, and with no subnormal operand or result (XLA:CPU flushes those)."""
+    fn = _HOST_FOLD.get(name)
+    if fn is None or params or not all(isinstance(a, np.floating) and a.dtype == args[0].dtype for a in args):
+        return None
+    tiny = np.finfo(args[0].dtype).tiny
+    if any(a != 0 and abs(a) < tiny for a in args):
+        return None
+    with np.errstate(all="ignore"):
+        value = fn(*args)
+    if isinstance(value, np.floating) and value != 0 and abs(value) < tiny:
+        return None
+    return np.asarray(value, dtype)[()]
 
 
 def _made(name, args, out):

@@ -115,16 +115,19 @@ def is_singular(mech: Mechanism, q) -> Array:
     return ~(exists & regular)
 
 
-_is_singular_jit = jax.jit(is_singular)
+@jax.jit
+def _cannot_assemble(mech: Mechanism, q) -> Array:
+    """``True`` where the geometry's own assembly test fails at ``q`` or :func:`is_singular`: one compiled call."""
+    return jnp.logical_not(jnp.asarray(mech.geometry.assembles(q, mech.params))) | is_singular(mech, q)
 
 
 def check_assembly(mech: Mechanism, q) -> None:
     """Raise ``ValueError`` if the mechanism cannot assemble (or is singular) at the concrete angle ``q``."""
-    qa = jnp.atleast_1d(jnp.asarray(q, dtype=float))
+    qa = np.atleast_1d(np.asarray(q, dtype=float))
     independent = mech.geometry.coordinates[mech.m:]
     if qa.shape != (mech.dof,):
         raise ValueError(f"{mech.name}: q={q} must have {mech.dof} entr{'y' if mech.dof == 1 else 'ies'} {independent}")
-    if not bool(mech.geometry.assembles(qa, mech.params)) or bool(_is_singular_jit(mech, qa)):
+    if bool(_cannot_assemble(mech, qa)):
         raise ValueError(f"{mech.name}: cannot assemble at {independent[0]}={float(qa[0])} rad with these lengths")
 
 
