@@ -60,9 +60,10 @@ def scalarize(fun):
     """``fun`` with its arithmetic unrolled to scalars (see the module docstring); same signature and values.
 
     On traced arguments (under ``jit``, ``vmap``, ``grad``) the scalar program is made once per function,
-    argument structure and abstract values, kept in :data:`_PROGRAMS` as a jitted function, and called after
-    that (one equation in the caller's trace, which XLA inlines): the four stages of an RK4 step share one interpretation, and so do the
-    traces of runs that differ only in what ``jit`` treats as static outside ``fun`` (horizon, decimation).
+    argument structure and abstract values, kept in :data:`_PROGRAMS` as a jitted function and called after
+    that (:class:`_Program`: one equation in the caller's trace, which XLA inlines).  The four stages of an
+    RK4 step share one interpretation, and so do the traces of runs that differ only in what stays outside
+    ``fun`` (horizon, decimation, integrator).
     A ``fun`` that closes over values, and calls with concrete arguments (whose values the interpreter
     folds in), are interpreted every time.
     """
@@ -78,24 +79,44 @@ def scalarize(fun):
             return jax.tree_util.tree_unflatten(out_tree, outs)
         program = _PROGRAMS.get(key)
         if program is None:
-            program = _record(fun, in_tree, flat)
-            if len(_PROGRAMS) >= _MAX_PROGRAMS:
+            program = _PROGRAMS[key] = _Program(fun, in_tree)
+            if len(_PROGRAMS) > _MAX_PROGRAMS:
                 del _PROGRAMS[next(iter(_PROGRAMS))]
-            _PROGRAMS[key] = program
-        call, out_tree = program
-        if call is None:  # Unsupported
+        if not program.supported:
             return fun(*args)
-        return jax.tree_util.tree_unflatten(out_tree, call(*flat))
+        try:
+            outs = program.call(*flat)
+        except Unsupported:  # met while tracing the program (its first call)
+            program.supported = False
+            return fun(*args)
+        return jax.tree_util.tree_unflatten(program.out_tree, outs)
 
     return wrapped
 
 
 _PROGRAMS: dict = {}
-"""The scalar programs :func:`scalarize` made: ``(fun, argument tree, abstract values, native) -> (the scalar
-operations as a jitted function of the flat arguments, output tree)``, ``(None, None)`` where the interpreter met a primitive it has no rule
-for.  At most :data:`_MAX_PROGRAMS`, the oldest dropped first."""
+"""The scalar programs :func:`scalarize` made, ``(fun, argument tree, abstract values, native) -> _Program``; at most
+:data:`_MAX_PROGRAMS`, the oldest dropped first."""
 
 _MAX_PROGRAMS = 256
+
+
+class _Program:
+    """``fun`` interpreted to scalar operations as a jitted function of the flat arguments.  ``jit`` traces it (runs
+    the interpreter) on the first call and keeps the trace: a later call is one equation in the caller's trace,
+    its transformations (``vmap``, ``jvp``, transposition) cached by JAX, and XLA inlines it."""
+
+    def __init__(self, fun, in_tree):
+        self.supported = True
+        self.out_tree = None
+
+        def program(*xs):
+            outs, self.out_tree = _interpret(fun, in_tree, list(xs))
+            if outs is None:
+                raise Unsupported(getattr(fun, "__name__", "fun"))
+            return outs
+
+        self.call = jax.jit(program)
 
 
 def _program_key(fun, in_tree, flat):
@@ -128,26 +149,6 @@ def _interpret(fun, in_tree, flat):
         _local.cache = outer
     return ([_from_scalars(o, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)],
             jax.tree_util.tree_structure(out_shape))
-
-
-def _record(fun, in_tree, flat):
-    """``(jitted program, output tree)``: :func:`_interpret` traced on abstract arguments shaped like ``flat``."""
-    trees = []
-
-    def program(*xs):
-        outs, out_tree = _interpret(fun, in_tree, list(xs))
-        if outs is None:
-            raise Unsupported
-        trees.append(out_tree)
-        return outs
-
-    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=jax.typeof(x).weak_type) for x in flat]
-    try:
-        closed = jax.make_jaxpr(program)(*specs)
-    except Unsupported:
-        return None, None
-    # one call in the caller's trace (its jaxpr traced once, its transformations cached by JAX); XLA inlines it
-    return jax.jit(jex_core.jaxpr_as_fun(closed)), trees[0]
 
 
 # ---------------------------------------------------------------------------------------
@@ -319,25 +320,48 @@ def _apply_new(prim, params, args, dtype):
 
 _HOST_FOLD = {"add": np.add, "add_any": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide,
               "neg": np.negative, "sqrt": np.sqrt, "abs": np.abs, "eq": np.equal, "ne": np.not_equal, "lt": np.less,
-              "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal}
-"""Operations on floating-point constants that numpy rounds as XLA does (IEEE 754, correctly rounded), folded without
-compiling a one-operation XLA program for each."""
+              "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal, "and": np.logical_and,
+              "or": np.logical_or, "not": np.logical_not}
+"""Operations on constants that numpy evaluates as XLA does (IEEE 754 floating point, correctly rounded; integers
+wrapping), folded without compiling a one-operation XLA program for each."""
+
+_HOST_FOLD_INT = {"add", "add_any", "sub", "mul", "neg", "eq", "ne", "lt", "le", "gt", "ge"}  # no integer division
+_HOST_FOLD_BOOL = {"eq", "ne", "and", "or", "not"}
 
 
 def _fold_on_host(name, params, args, dtype):
-    """The value of ``name(*args)`` on float constants computed by numpy, or ``None`` (then XLA folds it): only for
-    :data:`_HOST_FOLD`, without parameters, and with no subnormal operand or result (XLA:CPU flushes those)."""
+    """``name(*args)`` on constants of one dtype computed by numpy, or ``None`` (then XLA folds it).  Only the
+    operations of :data:`_HOST_FOLD` without parameters, and no subnormal float operand or result (XLA:CPU flushes
+    those); a ``convert_element_type`` that rounds the same in both (not float to integer)."""
+    if name == "convert_element_type":
+        (a,) = args
+        new = np.dtype(params["new_dtype"])
+        if (not isinstance(a, np.generic) or (np.issubdtype(a.dtype, np.floating) and not np.issubdtype(new, np.floating))
+                or _subnormal(a) or np.issubdtype(new, np.complexfloating) or np.issubdtype(a.dtype, np.complexfloating)):
+            return None
+        value = np.asarray(a).astype(new)[()]
+        return None if _subnormal(value) else value
     fn = _HOST_FOLD.get(name)
-    if fn is None or params or not all(isinstance(a, np.floating) and a.dtype == args[0].dtype for a in args):
+    if fn is None or params or not all(isinstance(a, np.generic) and a.dtype == args[0].dtype for a in args):
         return None
-    tiny = np.finfo(args[0].dtype).tiny
-    if any(a != 0 and abs(a) < tiny for a in args):
+    kind = args[0].dtype
+    if np.issubdtype(kind, np.floating):
+        if name in ("and", "or", "not") or any(_subnormal(a) for a in args):
+            return None
+    elif np.issubdtype(kind, np.integer):
+        if name not in _HOST_FOLD_INT:
+            return None
+    elif kind != np.bool_ or name not in _HOST_FOLD_BOOL:
         return None
     with np.errstate(all="ignore"):
         value = fn(*args)
-    if isinstance(value, np.floating) and value != 0 and abs(value) < tiny:
+    if _subnormal(value):
         return None
     return np.asarray(value, dtype)[()]
+
+
+def _subnormal(x) -> bool:
+    return bool(np.issubdtype(x.dtype, np.floating) and x != 0 and abs(x) < np.finfo(x.dtype).tiny)
 
 
 def _made(name, args, out):

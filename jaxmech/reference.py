@@ -24,6 +24,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .schedule import spline as _bspline
 
@@ -54,9 +55,18 @@ class Reference:
 
 def _ref(kind, q_start, q_end, duration=1.0, amplitude=0.0, period=1.0, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0,
          points=()):
-    f = lambda x: jnp.atleast_1d(jnp.asarray(x, dtype=jnp.result_type(float)))  # noqa: E731
-    return Reference(kind, f(q_start), f(q_end), f(duration)[0], f(amplitude), f(period)[0], f(lambda_d),
-                     f(lambda_amplitude), f(lambda_period)[0], jnp.asarray(points, dtype=jnp.result_type(float)).reshape(-1))
+    dtype = jnp.result_type(float)
+    values = (q_start, q_end, duration, amplitude, period, lambda_d, lambda_amplitude, lambda_period, points)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(values)):
+        f = lambda x: jnp.atleast_1d(jnp.asarray(x, dtype=dtype))  # noqa: E731
+        g = lambda x: f(x)[0]  # noqa: E731
+        flat = jnp.asarray(points, dtype=dtype).reshape(-1)
+    else:  # concrete numbers: shaped by numpy and placed as they are (no one-operation XLA programs to compile)
+        f = lambda x: jax.device_put(np.atleast_1d(np.asarray(x, dtype=dtype)))  # noqa: E731
+        g = lambda x: jax.device_put(np.atleast_1d(np.asarray(x, dtype=dtype))[0])  # noqa: E731
+        flat = jax.device_put(np.asarray(points, dtype=dtype).reshape(-1))
+    return Reference(kind, f(q_start), f(q_end), g(duration), f(amplitude), g(period), f(lambda_d),
+                     f(lambda_amplitude), g(lambda_period), flat)
 
 
 def setpoint(q_d, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
