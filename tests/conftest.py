@@ -23,10 +23,20 @@ Q_RANGE = {
 }
 
 
-@pytest.fixture(autouse=True, scope="session")
-def _compilation_cache_in_tmp(tmp_path_factory):
-    """The CLI's persistent compilation cache (in-process and in subprocesses) lives in a session temporary folder."""
-    os.environ["JAXMECH_CACHE_DIR"] = str(tmp_path_factory.mktemp("xla-cache"))
+def pytest_sessionstart(session):
+    """One persistent compilation cache for the whole run, in its temporary folder, set before the test modules
+    are imported (JAX decides at its first compilation whether a cache is used): every program is compiled once,
+    by whichever test first needs it, for the in-process tests, the CLI's subprocesses and both pytest-xdist
+    workers, which share the run's base folder; another test that builds the same program reads it back."""
+    base = session.config._tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # .../pytest-N/popen-gwK: the workers' common parent
+        base = base.parent
+    cache = base / "xla-cache"
+    cache.mkdir(exist_ok=True)
+    os.environ["JAXMECH_CACHE_DIR"] = str(cache)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @pytest.fixture

@@ -2,8 +2,10 @@
 
 At random states of every mechanism, in both formulations, with no loads, a known slider force,
 Coulomb + viscous friction, a controller whose model differs in masses only (shared kinematics) and
-one whose masses and a length differ (its own kinematics), both regressors and the three switchings
-(sat, tanh, sign): q̈ and every Observation field agree to 1e-12 relative (max |Δ| over max |·| of
+one whose masses and a length differ (its own kinematics): the unloaded plant under every law (both
+regressors × the three switchings sat, tanh, sign), each load and controller case under both regressors
+(the switching function enters the law only as sat/tanh/sign of s/ε, the same in both derivations):
+q̈ and every Observation field agree to 1e-12 relative (max |Δ| over max |·| of
 each output), and so do the directional derivatives (jvp) of q̈ and λ along random directions in
 (q, q̇, plant parameters).
 
@@ -34,6 +36,7 @@ LENGTH = {"slider_crank": "l", "quick_return": "S", "toggle": "r3", "four_bar": 
 FORMS = ("paper", "guide")
 CASES = ("none", "force", "friction", "masses", "controller")
 LAWS = [(reg, sw) for reg in ("reference", "desired") for sw in ("sat", "tanh", "sign")]
+CASE_LAWS = [("reference", "sat"), ("desired", "tanh")]  # the load and controller cases: both regressors
 RTOL = 1e-12
 GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.5, alpha_bar=1.3, alpha=0.9)  # ε: sat both inside and outside its layer
 
@@ -55,8 +58,9 @@ def _case(plant, case):
     return plant.with_params(**changes), friction
 
 
-def _all_cases(name, plant_p, t, x, laws=LAWS):
-    """``{(form, case, reg, sw): ((q̈, Observation) lean, (q̈, Observation) array)}`` at ``x = (q, q̇)``."""
+def _all_cases(name, plant_p, t, x, laws=None):
+    """``{(form, case, reg, sw): ((q̈, Observation) lean, (q̈, Observation) array)}`` at ``x = (q, q̇)``: ``laws``
+    for every case, or (``None``) :data:`LAWS` for the unloaded plant and :data:`CASE_LAWS` for the others."""
     geometry = jm.GEOMETRIES[name]
     q, qd = x[:1], x[1:]
     ref = _reference(geometry)
@@ -72,7 +76,7 @@ def _all_cases(name, plant_p, t, x, laws=LAWS):
             assert shared == (case == "masses")
             kin = shared_kin if case != "controller" else closed_loop.kinematics(
                 closed_loop.ClosedLoop(plant, controller, GAINS, ref, friction), q)
-            for reg, sw in laws:
+            for reg, sw in (laws or (LAWS if case == "none" else CASE_LAWS)):
                 system = closed_loop.ClosedLoop(plant, controller, GAINS, ref, loads, reg, sw, shared)
                 lean = closed_loop.evaluate_closed_loop(system, t, q, qd, kin)
                 array = closed_loop.evaluate_closed_loop(
@@ -150,7 +154,7 @@ def test_lean_closed_loop_equals_array_code(name, rng):
                 effect[form, reg, "switching"] = max(effect.get((form, reg, "switching"), 0.0),
                                                      _relative(U[reg, "tanh"], U[reg, "sign"]))
             if sliders:
-                friction = float(np.max(np.abs(results[form, "friction", "reference", "tanh"][0][1].friction)))
+                friction = float(np.max(np.abs(results[form, "friction", "desired", "tanh"][0][1].friction)))
                 effect[form, "friction", "force"] = max(effect.get((form, "friction", "force"), 0.0), friction / 0.05)
     weak = {k: v for k, v in effect.items() if not v > (1e-4 if k[2] == "U" else 1e-6)}
     assert not weak, weak
