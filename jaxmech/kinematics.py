@@ -125,7 +125,8 @@ def check_assembly(mech: Mechanism, q) -> None:
     if qa.shape != (mech.dof,):
         raise ValueError(f"{mech.name}: q={q} must have {mech.dof} entr{'y' if mech.dof == 1 else 'ies'} {independent}")
     if not bool(mech.geometry.assembles(qa, mech.params)) or bool(_is_singular_jit(mech, qa)):
-        raise ValueError(f"{mech.name}: cannot assemble at {independent[0]}={float(qa[0])} rad with these lengths")
+        at = ", ".join(f"{c}={float(v)}" for c, v in zip(independent, qa))
+        raise ValueError(f"{mech.name}: cannot assemble at {at} rad with these lengths")
 
 
 def newton_dependent(constraint_fn, q, p_guess, params, iterations: int = 30):

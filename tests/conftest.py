@@ -11,7 +11,7 @@ import pytest  # noqa: E402
 
 import jaxmech as jm  # noqa: E402
 
-ALL = ("slider_crank", "quick_return", "toggle", "four_bar")
+ALL = ("slider_crank", "quick_return", "toggle", "four_bar", "five_bar")
 PAPER = ("slider_crank", "quick_return", "toggle")
 
 # the range of the paper's motion for each mechanism (where the reductions are regular)
@@ -20,6 +20,9 @@ Q_RANGE = {
     "quick_return": (0.0, 2 * np.pi),
     "toggle": (0.0, 2 * np.pi),
     "four_bar": (0.0, 2 * np.pi),
+    # two angles: a box of ±0.3 rad about the default start, inside the "up" assembly mode and clear of both
+    # singularities (its smallest |det Φ_p|/ℓ² is 0.47; at ±0.4 rad it reaches 0.08 and at ±0.5 the loop opens)
+    "five_bar": (np.array(jm.GEOMETRIES["five_bar"].q0) - 0.3, np.array(jm.GEOMETRIES["five_bar"].q0) + 0.3),
 }
 
 
@@ -36,8 +39,9 @@ def rng():
 
 def random_states(name, rng, count):
     lo, hi = Q_RANGE[name]
-    q = rng.uniform(lo, hi, size=(count, 1))
-    qd = rng.normal(scale=3.0, size=(count, 1))
+    dof = jm.GEOMETRIES[name].dof
+    q = rng.uniform(lo, hi, size=(count, dof))
+    qd = rng.normal(scale=3.0, size=(count, dof))
     return q, qd
 
 
