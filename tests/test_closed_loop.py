@@ -22,20 +22,34 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import _numpy_eval
-from conftest import ALL
+from conftest import ALL, random_states
 
 import jaxmech as jm
 from jaxmech import closed_loop
 from jaxmech.kinematics import kinematic_parameters, same_kinematics
 
 FIELDS = closed_loop.Observation._fields
-MASS = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB", "four_bar": "mb"}
-LENGTH = {"slider_crank": "l", "quick_return": "S", "toggle": "r3", "four_bar": "b"}
+MASS = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB", "four_bar": "mb", "five_bar": "mP"}
+LENGTH = {"slider_crank": "l", "quick_return": "S", "toggle": "r3", "four_bar": "b", "five_bar": "b2"}
 FORMS = ("paper", "guide")
 CASES = ("none", "force", "friction", "masses", "controller")
 LAWS = [(reg, sw) for reg in ("reference", "desired") for sw in ("sat", "tanh", "sign")]
 RTOL = 1e-12
 GAINS = jm.Gains(Lambda=5.0, K=20.0, eps=0.5, alpha_bar=1.3, alpha=0.9)  # ε: sat both inside and outside its layer
+# two degrees of freedom: full (non-symmetric) 2 × 2 Λ and K, so that every matrix product of the law is exercised
+MATRIX_GAINS = jm.Gains(Lambda=np.array([[5.0, 1.0], [0.5, 4.0]]), K=np.array([[20.0, 3.0], [-2.0, 15.0]]), eps=0.5,
+                        alpha_bar=1.3, alpha=0.9)
+
+
+def _gains(geometry):
+    return GAINS if geometry.dof == 1 else MATRIX_GAINS
+
+
+def _forms_cases(geometry):
+    """Without sliders the "guide" formulation is the "paper" one and slider loads act on nothing: one form, no load cases."""
+    if geometry.sliders:
+        return FORMS, CASES
+    return FORMS[:1], tuple(c for c in CASES if c not in ("force", "friction"))
 
 
 def _reference(geometry):
@@ -58,15 +72,18 @@ def _case(plant, case):
 def _all_cases(name, plant_p, t, x, laws=LAWS):
     """``{(form, case, reg, sw): ((q̈, Observation) lean, (q̈, Observation) array)}`` at ``x = (q, q̇)``."""
     geometry = jm.GEOMETRIES[name]
-    q, qd = x[:1], x[1:]
+    k = geometry.dof
+    q, qd = x[:k], x[k:]
     ref = _reference(geometry)
+    GAINS = _gains(geometry)
     out = {}
-    for form in FORMS:
+    forms, cases = _forms_cases(geometry)
+    for form in forms:
         plant = jm.mechanism(name, form).with_params(**plant_p)
         friction = _case(plant, "friction")[1]
         # the plant's kinematics with every formulation's J, shared by all cases but the last
         shared_kin = closed_loop.kinematics(closed_loop.ClosedLoop(plant, None, GAINS, ref, friction), q)
-        for case in CASES:
+        for case in cases:
             controller, loads = _case(plant, case)
             shared = controller is not None and same_kinematics(plant, controller)
             assert shared == (case == "masses")
@@ -96,11 +113,16 @@ def _assert_close(errors):
 
 def _states(name, rng, count=3, near_reference=True):
     geometry = jm.GEOMETRIES[name]
-    lo, hi = sorted((geometry.q0[0], geometry.q_target[0]))
+    k = geometry.dof
     ts = rng.uniform(0.0, 0.8, count)
-    xs = np.c_[rng.uniform(lo - 0.3, hi + 0.3, count), rng.normal(scale=2.0, size=count)]
+    if k == 1:
+        lo, hi = sorted((geometry.q0[0], geometry.q_target[0]))
+        xs = np.c_[rng.uniform(lo - 0.3, hi + 0.3, count), rng.normal(scale=2.0, size=count)]
+    else:  # inside the box where the mechanism is regular (conftest.Q_RANGE)
+        q, qd = random_states(name, rng, count)
+        xs = np.c_[q, qd * 2.0 / 3.0]
     if near_reference:  # at rest near the reference: inside the boundary layer
-        ts[0], xs[0] = 0.0, (geometry.q0[0] + 1e-4, 0.0)
+        ts[0], xs[0] = 0.0, np.r_[np.asarray(geometry.q0) + 1e-4, np.zeros(k)]
     return jnp.asarray(ts), jnp.asarray(xs)
 
 
@@ -135,7 +157,7 @@ def test_lean_closed_loop_equals_array_code(name, rng):
         _assert_close({(*key, k): _relative(a, b) for key, ((qdd, obs), (qdd_a, obs_a)) in results.items()
                        for k, a, b in [("qdd", qdd, qdd_a)] + [(f, getattr(obs, f), getattr(obs_a, f)) for f in FIELDS]})
         # not vacuous (at some state): the loads act, each controller's model differs from the plant, the laws differ
-        for form in FORMS:
+        for form in _forms_cases(jm.GEOMETRIES[name])[0]:
             base = results[form, "none", "reference", "sat"][0][1]
             for case in ("masses", "controller") + (("force", "friction") if sliders else ()):
                 other = results[form, case, "reference", "sat"][0][1]
@@ -161,7 +183,7 @@ def test_lean_closed_loop_derivatives_equal_array_code(name, rng):
     """jvp of q̈ and λ along random directions in (q, q̇, every plant parameter); every form and case, tanh."""
     plant_p = _defaults(name)
     ts, xs = _states(name, rng, 2, near_reference=False)
-    dxs = jnp.asarray(rng.normal(size=(2, 2)))
+    dxs = jnp.asarray(rng.normal(size=(2, 2 * jm.GEOMETRIES[name].dof)))
     dps = {k: v * jnp.asarray(rng.normal(scale=0.1, size=2)) for k, v in plant_p.items()}
 
     def tangents(t, x, dx, dp):

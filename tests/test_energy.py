@@ -45,3 +45,31 @@ def test_energy_conserved_over_full_turns(name, formulation):
     assert drift < 1e-9, drift
     assert float(residual.max()) < 1e-12
     assert abs(float(theta[-1]) - q0) > 4 * np.pi  # at least two full turns
+
+
+def test_five_bar_energy_conserved_while_swinging():
+    """The five-bar hanging in its "down" assembly mode (cranks near −π/2, P below them) swings for 1 s without
+    reaching a singularity: energy and the loop closure are kept, and both cranks travel."""
+    mech = jm.mechanism("five_bar", mode=-1.0)
+    zero_U = jnp.zeros(mech.n)
+
+    def f(t, q, qd):
+        return jm.forward_dynamics(mech, q, qd, zero_U)
+
+    @jax.jit
+    def run(x0):
+        def body(x, _):
+            x = rk4(f, 0.0, x, DT)
+            Q = jm.full_coordinates(mech, x[0])
+            margin = jm.kinematics.assembly_margin(mech, Q)
+            return x, (jm.energy(mech, x[0], x[1]), jnp.abs(jm.constraint(mech, Q)).max(), margin, x[0])
+
+        return (jax.lax.scan(body, x0, None, length=int(round(1.0 / DT)))[1], jm.energy(mech, *x0))
+
+    x0 = (jnp.array([-1.57, -1.57]), jnp.array([4.0, 4.0]))
+    (E, residual, margin, q), E0 = run(x0)
+    drift = float(jnp.abs(E - E0).max()) / abs(float(E0))
+    assert drift < 1e-9, drift
+    assert float(residual.max()) < 1e-12
+    assert float(margin.min()) > 0.1  # regular all along (the singularity check flags 1e-9)
+    assert float((q.max(0) - q.min(0)).min()) > 0.5  # both cranks swing by more than 0.5 rad

@@ -10,8 +10,11 @@ import jaxmech as jm
 from conftest import ALL, full_state_terms, random_states
 
 
-@pytest.mark.parametrize("formulation", ["paper", "guide"])
-@pytest.mark.parametrize("name", ALL)
+# the five-bar has no sliders, so its "guide" formulation is its "paper" one: run once
+CASES = [(name, f) for name in ALL for f in ("paper", "guide") if not (name == "five_bar" and f == "guide")]
+
+
+@pytest.mark.parametrize("name,formulation", CASES)
 def test_multipliers_match_kkt(name, formulation, rng):
     mech = jm.mechanism(name, formulation)
     n, m = mech.n, mech.m

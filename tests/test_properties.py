@@ -29,7 +29,8 @@ def test_property2_mdot_minus_2nc_is_skew(name, rng):
 
 @pytest.mark.parametrize("name", ALL)
 def test_property4_corrected_adot_minus_2_lt_n1(name, rng):
-    """Ȧ − 2LᵀN1 is skew-symmetric; for n − m = 1 it is identically zero (docs/paper-errata.md, item 3)."""
+    """Ȧ − 2LᵀN1 is skew-symmetric (docs/paper-errata.md, item 3): identically zero for n − m = 1, a non-zero
+    skew matrix for the five-bar's n − m = 2."""
     mech = jm.mechanism(name)
 
     @jax.jit
@@ -41,9 +42,13 @@ def test_property4_corrected_adot_minus_2_lt_n1(name, rng):
         return Adot - 2.0 * L.T @ N1, jnp.abs(Adot).max()
 
     q, qd = random_states(name, rng, 64)
+    largest = 0.0
     for i in range(64):
         r, scale = residual(q[i], qd[i])
-        assert float(jnp.abs(r).max()) <= 1e-11 * max(float(scale), 1e-3)
+        assert float(jnp.abs(r + r.T).max()) <= 2e-11 * max(float(scale), 1e-3)
+        largest = max(largest, float(jnp.abs(r).max()) / max(float(scale), 1e-3))
+    if mech.dof > 1:
+        assert largest > 1e-3  # the skew part is not trivially zero: the property is tested, not implied
 
 
 @pytest.mark.parametrize("name", ALL)

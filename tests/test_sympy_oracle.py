@@ -18,6 +18,8 @@ import sympy as sp
 
 import jaxmech as jm
 
+from conftest import random_states
+
 
 def derive(oracle):
     """Symbolic M, N_C (Christoffel), N_G, Φ_Q, Φ̇_Q Q̇ and the reduced A, bias of one oracle."""
@@ -39,21 +41,26 @@ def derive(oracle):
     Phi = sp.Matrix(oracle["constraint"])
     Phi_Q = Phi.jacobian(Q)
     Phid_Qd = (Phi_Q * sp.Matrix(Qd)).jacobian(Q) * sp.Matrix(Qd)
-    # reduced (one degree of freedom): L = ∂Q/∂q = [−Φ_p⁻¹Φ_q; 1] by the implicit-function theorem, so
-    # T = ½ A q̇² with A = LᵀML and the reduced Lagrange equation A q̈ + ½ A' q̇² + V' = LᵀU, where
-    # ' = d/dq along the manifold = Σ_i L_i ∂/∂Q_i.  Everything stays a function of Q; Q = σ(q) is the
-    # hand-written closed form ``dependent``, evaluated numerically.
+    # reduced: L = ∂Q/∂q = [−Φ_p⁻¹Φ_q; I_k] by the implicit-function theorem, so T = ½ q̇ᵀA q̇ with A = LᵀML and
+    # Lagrange's equations in q read A q̈ + b = LᵀU with b_i = Σ_jl (∂_l A_ij − ½ ∂_i A_jl) q̇_j q̇_l + ∂_i V, where
+    # ∂_l = d/dq_l along the manifold = Σ_r L[r, l] ∂/∂Q_r (for k = 1: b = ½ A' q̇² + V').  Everything stays a
+    # function of Q; Q = σ(q) is the hand-written closed form ``dependent``, evaluated numerically.
     m = len(Phi)
-    L = sp.Matrix.vstack(-Phi_Q[:, :m].inv() * Phi_Q[:, m:], sp.Matrix([[1]]))
-    A = (L.T * M * L)[0, 0]
-    along = lambda expr: sum(sp.diff(expr, Qi) * L[i] for i, Qi in enumerate(Q))  # noqa: E731
-    bias = along(A) * qd**2 / 2 + along(V)
-    dep = sp.Matrix(oracle["dependent"] + [q])
+    qs = list(q) if isinstance(q, (list, tuple)) else [q]
+    qds = list(qd) if isinstance(qd, (list, tuple)) else [qd]
+    k = len(qs)
+    L = sp.Matrix.vstack(-Phi_Q[:, :m].inv() * Phi_Q[:, m:], sp.eye(k))
+    A = L.T * M * L
+    along = lambda expr, l: sum(sp.diff(expr, Qi) * L[i, l] for i, Qi in enumerate(Q))  # noqa: E731
+    dA = [[[along(A[i, j], l) for l in range(k)] for j in range(k)] for i in range(k)]  # dA[i][j][l] = ∂_l A_ij
+    bias = sp.Matrix([sum((dA[i][j][l] - dA[j][l][i] / 2) * qds[j] * qds[l] for j in range(k) for l in range(k))
+                      + along(V, i) for i in range(k)])
+    dep = sp.Matrix(oracle["dependent"] + qs)
     full = list(Q) + list(Qd)
     f = lambda expr, args: sp.lambdify(args, expr, "numpy")  # noqa: E731
     return {
         "M": f(M, full), "Nc": f(Nc, full), "NG": f(NG, full), "Phi_Q": f(Phi_Q, full), "Phid_Qd": f(Phid_Qd, full),
-        "A": f(A, list(Q)), "bias": f(bias, [*Q, qd]), "L": f(L, list(Q)), "dep": f(dep, [q]),
+        "A": f(A, list(Q)), "bias": f(bias, [*Q, *qds]), "L": f(L, list(Q)), "dep": f(dep, qs),
     }
 
 
@@ -150,8 +157,35 @@ def four_bar_oracle(p, formulation):
                 dependent=[sp.atan2(By - Ay, Bx - Ax), sp.atan2(By, Bx - d)])
 
 
+
+def five_bar_oracle(p, formulation):
+    """Cranks O1→A (a1, θ1), O2→B (a2, θ2), O2 = (d, 0); distal A→P (b1, β1), B→P (b2, β2); uniform bars; a point
+    mass mP at P; P on the left of A→B for mode = +1 (on the right for −1)."""
+    b1s, b2s, t1, t2, db1, db2, dt1, dt2 = sp.symbols("beta1 beta2 theta1 theta2 dbeta1 dbeta2 dtheta1 dtheta2")
+    d, a1, a2, l1, l2 = (sp.Float(p[k], 30) for k in ("d", "a1", "a2", "b1", "b2"))
+    ma1, ma2, mb1, mb2, mP, g = (sp.Float(p[k], 30) for k in ("ma1", "ma2", "mb1", "mb2", "mP", "g"))
+    Ax, Ay = a1 * sp.cos(t1), a1 * sp.sin(t1)
+    Bx, By = d + a2 * sp.cos(t2), a2 * sp.sin(t2)
+    Px, Py = Ax + l1 * sp.cos(b1s), Ay + l1 * sp.sin(b1s)
+    z = 0 * t1
+    bodies = [(Ax / 2, Ay / 2, t1, ma1, ma1 * a1**2 / 12),
+              ((d + Bx) / 2, By / 2, t2, ma2, ma2 * a2**2 / 12),
+              (Ax + l1 / 2 * sp.cos(b1s), Ay + l1 / 2 * sp.sin(b1s), b1s, mb1, mb1 * l1**2 / 12),
+              (Bx + l2 / 2 * sp.cos(b2s), By + l2 / 2 * sp.sin(b2s), b2s, mb2, mb2 * l2**2 / 12),
+              (Px, Py, z, mP, 0)]
+    constraint = [Px - Bx - l2 * sp.cos(b2s), Py - By - l2 * sp.sin(b2s)]
+    # P: intersection of the circles |P − A| = b1 and |P − B| = b2, on the side of A → B that mode picks
+    ex, ey = Bx - Ax, By - Ay
+    ell = sp.sqrt(ex**2 + ey**2)
+    cos_a = (l1**2 + ell**2 - l2**2) / (2 * l1 * ell)
+    sin_a = int(p["mode"]) * sp.sqrt(1 - cos_a**2)
+    Xp = Ax + l1 * (cos_a * ex - sin_a * ey) / ell
+    Yp = Ay + l1 * (cos_a * ey + sin_a * ex) / ell
+    return dict(Q=[b1s, b2s, t1, t2], Qd=[db1, db2, dt1, dt2], q=[t1, t2], qd=[dt1, dt2], g=g, bodies=bodies,
+                constraint=constraint, dependent=[sp.atan2(Yp - Ay, Xp - Ax), sp.atan2(Yp - By, Xp - Bx)])
+
 ORACLES = {"slider_crank": slider_crank_oracle, "quick_return": quick_return_oracle, "toggle": toggle_oracle,
-           "four_bar": four_bar_oracle}
+           "four_bar": four_bar_oracle, "five_bar": five_bar_oracle}
 
 @jax.jit
 def engine(mech, Qv, Qdv, q, qd, U):
@@ -159,8 +193,8 @@ def engine(mech, Qv, Qdv, q, qd, U):
     t = jm.model_terms(mech, q, qd)
     return dict(M=jm.mass_matrix(mech, Qv), Nc=jm.coriolis_matrix(mech, Qv, Qdv), NG=jm.gravity_vector(mech, Qv),
                 Phi_Q=jm.constraint_jacobian(mech, Qv), Qm=jm.full_coordinates(mech, q),
-                A=jm.reduced_inertia(mech, q)[0, 0], bias=(t.L.T @ t.bias)[0], L=t.L[:, 0],
-                qdd=jm.forward_dynamics(mech, q, qd, U)[0], lam=jm.multipliers(mech, q, qd, U))
+                A=jm.reduced_inertia(mech, q), bias=t.L.T @ t.bias, L=t.L,
+                qdd=jm.forward_dynamics(mech, q, qd, U), lam=jm.multipliers(mech, q, qd, U))
 
 
 CASES = [
@@ -174,6 +208,8 @@ CASES = [
     ("quick_return", "guide", {"g": 9.81}),
     ("four_bar", "paper", {}),
     ("four_bar", "paper", {"g": 0.0}),
+    ("five_bar", "paper", {}),
+    ("five_bar", "paper", {"mode": -1.0, "g": 0.0, "b2": 0.3, "mP": 0.2}),
 ]
 
 
@@ -182,35 +218,36 @@ def test_engine_matches_sympy_lagrange(name, formulation, overrides, rng):
     mech = jm.mechanism(name, formulation, **overrides)
     p = {k: float(v) for k, v in mech.params.items()}
     o = derive(ORACLES[name](p, formulation))
-    n, m = mech.n, mech.m
+    n, m, k = mech.n, mech.m, mech.dof
 
     for _ in range(16):
         # full coordinates: any Q, on the manifold or not
         Qv, Qdv = rng.uniform(-np.pi, np.pi, n), rng.normal(size=n)
-        # reduced state and a random generalised force on all coordinates
-        q, qd, U = rng.uniform(0, 2 * np.pi, 1), rng.normal(scale=3.0, size=1), rng.normal(size=n)
+        # reduced state (inside the mechanism's regular range) and a random generalised force on all coordinates
+        q, qd = (x[0] for x in random_states(name, rng, 1))
+        U = rng.normal(size=n)
         e = engine(mech, Qv, Qdv, q, qd, U)
         args = (*Qv, *Qdv)
         for key in ("M", "Nc", "NG", "Phi_Q"):
             want = num(o[key](*args)).reshape(np.shape(e[key]))
             np.testing.assert_allclose(e[key], want, rtol=1e-12, atol=1e-14 * (1 + np.abs(want).max()), err_msg=key)
         # on the manifold
-        Qm = num(o["dep"](q[0])).ravel()
+        Qm = num(o["dep"](*q)).ravel()
         np.testing.assert_allclose(e["Qm"], Qm, rtol=0, atol=1e-12, err_msg="sigma(q)")
-        L = num(o["L"](*Qm)).ravel()
+        L = num(o["L"](*Qm)).reshape(n, k)
         np.testing.assert_allclose(e["L"], L, rtol=1e-12, atol=1e-14 * np.abs(L).max(), err_msg="L")
-        A, bias = float(o["A"](*Qm)), float(o["bias"](*Qm, qd[0]))
-        np.testing.assert_allclose(e["A"], A, rtol=1e-12, err_msg="A")
-        np.testing.assert_allclose(e["bias"], bias, rtol=1e-12, atol=1e-14 * A * (1 + qd[0] ** 2), err_msg="bias")
-        np.testing.assert_allclose(e["qdd"], (L @ U - bias) / A, rtol=1e-12, atol=1e-12, err_msg="qdd")
+        A, bias = num(o["A"](*Qm)).reshape(k, k), num(o["bias"](*Qm, *qd)).ravel()
+        np.testing.assert_allclose(e["A"], A, rtol=1e-12, atol=1e-14 * np.abs(A).max(), err_msg="A")
+        np.testing.assert_allclose(e["bias"], bias, rtol=1e-12, atol=1e-14 * np.abs(A).max() * (1 + qd @ qd), err_msg="bias")
+        np.testing.assert_allclose(e["qdd"], np.linalg.solve(A, L.T @ U - bias), rtol=1e-12, atol=1e-12, err_msg="qdd")
         # multipliers from the KKT system of the oracle's own terms
-        Qdm = L * qd[0]
+        Qdm = L @ qd
         margs = (*Qm, *Qdm)
         M, Phi_Q = num(o["M"](*margs)), num(o["Phi_Q"](*margs)).reshape(m, n)
         h = num(o["Nc"](*margs)) @ Qdm + num(o["NG"](*margs)).ravel()
         kkt = np.block([[M, Phi_Q.T], [Phi_Q, np.zeros((m, m))]])
         sol = np.linalg.solve(kkt, np.concatenate([U - h, -num(o["Phid_Qd"](*margs)).ravel()]))
-        np.testing.assert_allclose(sol[n - 1], e["qdd"], rtol=1e-11, atol=1e-11, err_msg="KKT qdd")
+        np.testing.assert_allclose(sol[n - k:n], e["qdd"], rtol=1e-11, atol=1e-11, err_msg="KKT qdd")
         lam = sol[n:]
         np.testing.assert_allclose(e["lam"], lam, rtol=1e-12, atol=1e-14 * (1 + np.abs(lam).max()), err_msg="lambda")
 
