@@ -10,6 +10,10 @@ from jaxmech.kinematics import newton_dependent
 
 from conftest import ALL
 
+# the five-bar (two DOF) is left out: its compilation here costs 23 s (measured under load); its derivatives are
+# checked by tests/test_closed_loop.py (jvp of the lean loop against the array code)
+ONE_DOF = tuple(n for n in ALL if n != "five_bar")
+
 PARAM = {"slider_crank": "l", "quick_return": "R", "toggle": "r3", "four_bar": "b"}
 MASS = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB", "four_bar": "mb"}
 
@@ -18,7 +22,7 @@ def _central(f, x, h):
     return (f(x + h) - f(x - h)) / (2 * h)
 
 
-@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("name", ONE_DOF)
 def test_gradients_match_central_differences(name):
     mech = jm.mechanism(name)
     q0 = jnp.array([mech.geometry.q0[0] + 0.3])

@@ -11,6 +11,10 @@ from conftest import ALL, random_states
 import jaxmech as jm
 from jaxmech._scalarize import scalarize
 
+# the five-bar (two DOF) is left out: its compilation here costs 48-140 s (measured under load); its derivatives are
+# checked by tests/test_closed_loop.py (jvp of the lean loop against the array code)
+ONE_DOF = tuple(n for n in ALL if n != "five_bar")
+
 
 
 def closed_loop(mech, ctrl_params, regressor, switching, loads):
@@ -20,7 +24,7 @@ def closed_loop(mech, ctrl_params, regressor, switching, loads):
                          regressor, switching)
 
 
-@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("name", ONE_DOF)
 @pytest.mark.parametrize("regressor,switching", [("reference", "sat"), ("desired", "sign")])
 def test_same_values_and_gradients(rng, name, regressor, switching):
     mech = jm.mechanism(name)
