@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .dynamics import ForceFeedback, applied_force
 from .model import Mechanism, unknown_name
@@ -67,14 +68,16 @@ class Gains:
     alpha: jax.Array | float = 1.0
 
     def as_dict(self) -> dict:
-        """``{name: float}`` of scalar gains (for reports and JSON); a schedule as ``{"values", "lo", "hi", "coordinate"}``."""
+        """``{name: float}`` of scalar gains (for reports and JSON); a matrix gain as a list of rows; a schedule as
+        ``{"values", "lo", "hi", "coordinate"}``."""
         return {k: _gain_json(getattr(self, k)) for k in GAIN_NAMES}
 
 
 def _gain_json(gain):
     if is_schedule(gain):
         return {"values": [float(v) for v in gain.values], "lo": gain.lo, "hi": gain.hi, "coordinate": gain.coordinate}
-    return float(gain)
+    value = np.asarray(gain, dtype=float)
+    return float(value) if value.ndim == 0 else value.tolist()  # a matrix gain as nested lists (rows)
 
 
 def as_matrix(x, k: int, dtype) -> jax.Array:

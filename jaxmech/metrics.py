@@ -1,20 +1,23 @@
-"""Performance metrics of a :class:`~jaxmech.simulate.Trajectory` (first independent coordinate).
+"""Performance metrics of a :class:`~jaxmech.simulate.Trajectory`, for any number of independent coordinates.
 
 All are ``jnp`` expressions of the saved samples, so they ``vmap`` over batches of
-trajectories and (where noted) are differentiable.  Let ``e(t) = q(t) − q_d(t_end)``,
-``Δ = q_d(t_end) − q(0)`` the step.
+trajectories and (where noted) are differentiable.  Let ``e_i(t) = q_i(t) − q_d,i(t_end)`` for each
+independent coordinate ``i``, ``Δ_i = q_d,i(t_end) − q_i(0)`` its step and ``‖Δ‖_∞ = max_i |Δ_i|`` the
+largest step.  With several coordinates (the five-bar's θ1, θ2) every metric takes the worst coordinate:
+the error is ``max_i |e_i|`` normalised by ``‖Δ‖_∞`` (so a coordinate that does not move still counts,
+and with one coordinate every definition is the scalar one).
 
-* :func:`settling_time`: the first sample time after which ``|q − target| ≤ band·|Δ|`` for
-  all later samples; ``target`` is the set-point (``around="setpoint"``) or the final value
+* :func:`settling_time`: the first sample time after which ``max_i |q_i − target_i| ≤ band·‖Δ‖_∞``
+  for all later samples; ``target`` is the set-point (``around="setpoint"``) or the final value
   (``"final"``).  ``inf`` if the last sample is outside.  Piecewise constant (not
   differentiable; :mod:`tuning` has smooth surrogates).
-* :func:`overshoot`: ``max(0, max_t (q − q_d(t_end))·sgn Δ) / |Δ|`` [fraction]; differentiable.
-* :func:`steady_state_error`: ``|q(t_end) − q_d(t_end)|`` [rad]; differentiable.
+* :func:`overshoot`: ``max(0, max_{t,i} (q_i − q_d,i(t_end))·sgn Δ_i) / ‖Δ‖_∞`` [fraction]; differentiable.
+* :func:`steady_state_error`: ``max_i |q_i(t_end) − q_d,i(t_end)|`` [rad]; differentiable.
 * :func:`force_error_final`, :func:`force_error_rms`: ``‖λ − λ_d‖`` at the end, and its RMS
   over the run [N]; differentiable.
-* :func:`peak_torque`: ``max |τ|`` [N·m]; :func:`torque_variation`: ``Σ |τ_{k+1} − τ_k|``, the
-  total variation of ``τ`` (chattering) [N·m]; differentiable.
-* :func:`reaching_time`: the first sample time with ``|s1| ≤ tol`` (the sliding surface
+* :func:`peak_torque`: ``max_{t,i} |τ_i|`` [N·m]; :func:`torque_variation`: ``Σ_i Σ_k |τ_i,k+1 − τ_i,k|``, the
+  total variation of ``τ`` summed over the actuators (chattering) [N·m]; differentiable.
+* :func:`reaching_time`: the first sample time with ``max_i |s1_i| ≤ tol`` (the sliding surface
   reached) [s].
 """
 
@@ -24,8 +27,10 @@ import jax.numpy as jnp
 
 
 def _step(traj):
-    target = traj.q_d[..., -1, 0]
-    return target, target - traj.q[..., 0, 0]
+    """``(target (…, k), Δ (…, k), ‖Δ‖_∞ (…,))``."""
+    target = traj.q_d[..., -1, :]
+    step = target - traj.q[..., 0, :]
+    return target, step, jnp.max(jnp.abs(step), axis=-1)
 
 
 def _last_exit_time(t, outside):
@@ -38,26 +43,26 @@ def _last_exit_time(t, outside):
 
 
 def settling_time(traj, band: float = 0.02, around: str = "setpoint"):
-    """Settling time into ``±band·|Δ|`` around the set-point or the final value [s]."""
-    target, step = _step(traj)
+    """Settling time into ``max_i |q_i − target_i| ≤ band·‖Δ‖_∞`` around the set-point or the final value [s]."""
+    target, _, scale = _step(traj)
     if around == "final":
-        target = traj.q[..., -1, 0]
+        target = traj.q[..., -1, :]
     elif around != "setpoint":
         raise ValueError(f"around={around!r}: choose 'setpoint' or 'final'")
-    outside = jnp.abs(traj.q[..., :, 0] - target[..., None]) > band * jnp.abs(step)[..., None]
-    return _last_exit_time(traj.t, outside)
+    error = jnp.max(jnp.abs(traj.q - target[..., None, :]), axis=-1)
+    return _last_exit_time(traj.t, error > band * scale[..., None])
 
 
 def overshoot(traj):
-    """Overshoot past the set-point as a fraction of the step (0 when none)."""
-    target, step = _step(traj)
-    past = (traj.q[..., :, 0] - target[..., None]) * jnp.sign(step)[..., None]
-    return jnp.maximum(jnp.max(past, axis=-1), 0.0) / jnp.abs(step)
+    """Overshoot past the set-point as a fraction of the largest step (0 when none), worst coordinate."""
+    target, step, scale = _step(traj)
+    past = (traj.q - target[..., None, :]) * jnp.sign(step)[..., None, :]
+    return jnp.maximum(jnp.max(past, axis=(-2, -1)), 0.0) / scale
 
 
 def steady_state_error(traj):
-    """``|q(t_end) − q_d(t_end)|`` [rad]."""
-    return jnp.abs(traj.q[..., -1, 0] - traj.q_d[..., -1, 0])
+    """``max_i |q_i(t_end) − q_d,i(t_end)|`` [rad]."""
+    return jnp.max(jnp.abs(traj.q[..., -1, :] - traj.q_d[..., -1, :]), axis=-1)
 
 
 def force_error_final(traj):
@@ -72,17 +77,17 @@ def force_error_rms(traj):
 
 def peak_torque(traj):
     """``max_t |τ|`` [N·m]."""
-    return jnp.max(jnp.abs(traj.tau[..., 0]), axis=-1)
+    return jnp.max(jnp.abs(traj.tau), axis=(-2, -1))
 
 
 def torque_variation(traj):
-    """Total variation ``Σ_k |τ_{k+1} − τ_k|`` of the saved torque [N·m] (chattering measure)."""
-    return jnp.sum(jnp.abs(jnp.diff(traj.tau[..., 0], axis=-1)), axis=-1)
+    """Total variation ``Σ_i Σ_k |τ_i,k+1 − τ_i,k|`` of the saved torques [N·m] (chattering measure)."""
+    return jnp.sum(jnp.abs(jnp.diff(traj.tau, axis=-2)), axis=(-2, -1))
 
 
 def reaching_time(traj, tol: float = 1e-2):
-    """First sample time with ``|s1| ≤ tol`` [s] (``inf`` if never)."""
-    inside = jnp.abs(traj.s1[..., 0]) <= tol
+    """First sample time with ``max_i |s1_i| ≤ tol`` [s] (``inf`` if never)."""
+    inside = jnp.max(jnp.abs(traj.s1), axis=-1) <= tol
     n = inside.shape[-1]
     first = jnp.min(jnp.where(inside, jnp.arange(n), n), axis=-1)
     return jnp.where(first == n, jnp.inf, jnp.take_along_axis(traj.t, jnp.minimum(first, n - 1)[..., None], axis=-1)[..., 0])

@@ -14,6 +14,11 @@ A :class:`Reference` is a pytree (its kind static), so batches of references ``v
   ``ṡ = s̈ = 0`` at the end; ``q̈_d`` is continuous.  Increasing ``points`` give a monotone
   move (a B-spline with monotone coefficients is monotone).
 
+* :func:`trajectory`: ``q_d = path(t)`` for any traceable function ``path`` (e.g. the joint path of an
+  end-effector path through a mechanism's inverse kinematics, :func:`jaxmech.mechanisms.five_bar.joint_path`);
+  ``q̇_d`` and ``q̈_d`` by forward-mode differentiation.  The function is static (part of the
+  reference's kind), so it cannot be batched or written to JSON.
+
 ``λ_d(t) = lambda_d + lambda_amplitude sin(2π t / lambda_period)`` (constant by default) [N].
 """
 
@@ -27,14 +32,14 @@ import jax.numpy as jnp
 
 from .schedule import spline as _bspline
 
-KINDS = ("setpoint", "quintic", "periodic", "spline")
+KINDS = ("setpoint", "quintic", "periodic", "spline", "trajectory")
 
 
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["q_start", "q_end", "duration", "amplitude", "period", "lambda_d", "lambda_amplitude", "lambda_period",
                  "points"],
-    meta_fields=["kind"],
+    meta_fields=["kind", "path"],
 )
 @dataclass(frozen=True)
 class Reference:
@@ -50,6 +55,7 @@ class Reference:
     lambda_amplitude: jax.Array
     lambda_period: jax.Array
     points: jax.Array  # the spline's interior control points (empty for the other kinds)
+    path: object = None  # "trajectory": the function t -> q_d(t) (static; compared by identity)
 
 
 def _ref(kind, q_start, q_end, duration=1.0, amplitude=0.0, period=1.0, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0,
@@ -82,6 +88,16 @@ def spline(q_start, q_end, duration, points, lambda_d=0.0, lambda_amplitude=0.0,
                 lambda_period=lambda_period, points=points)
 
 
+def trajectory(path, duration, lambda_d=0.0, lambda_amplitude=0.0, lambda_period=1.0) -> Reference:
+    """``q_d(t) = path(t)`` [rad] for a traceable ``path``; ``q_start = path(0)``, ``q_end = path(duration)`` [s] (what
+    the step check and the metrics read as the move's start and end)."""
+    if not callable(path):
+        raise ValueError(f"trajectory: path={path!r} must be a function of t [s] returning q_d [rad]")
+    ref = _ref("trajectory", path(0.0), path(float(duration)), duration, lambda_d=lambda_d,
+               lambda_amplitude=lambda_amplitude, lambda_period=lambda_period)
+    return Reference(**{**{f: getattr(ref, f) for f in ref.__dataclass_fields__}, "path": path})
+
+
 def evaluate(ref: Reference, t):
     """``(q_d, q̇_d, q̈_d, λ_d)`` at time ``t`` [s]."""
     w_l = 2.0 * jnp.pi / ref.lambda_period
@@ -108,4 +124,9 @@ def evaluate(ref: Reference, t):
         w = 2.0 * jnp.pi / ref.period
         return (ref.q_end + ref.amplitude * jnp.sin(w * t), ref.amplitude * w * jnp.cos(w * t),
                 -ref.amplitude * w**2 * jnp.sin(w * t), lam_d)
+    if ref.kind == "trajectory":
+        t = jnp.asarray(t, ref.q_end.dtype)
+        velocity = lambda t_: jax.jvp(ref.path, (t_,), (jnp.ones_like(t_),))  # noqa: E731
+        (q, qd), (_, qdd) = jax.jvp(velocity, (t,), (jnp.ones_like(t),))
+        return q, qd, qdd, lam_d
     raise ValueError(f"unknown reference kind {ref.kind!r}: choose one of {', '.join(KINDS)}")

@@ -224,7 +224,12 @@ def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "
 
 
 def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
-    """Raise ``ValueError`` naming the first gain that is non-finite, negative or of the wrong shape."""
+    """Raise ``ValueError`` naming the first gain that is non-finite, negative or of the wrong shape.
+
+    A matrix ``Λ`` (``(n−m, n−m)``) needs eigenvalues with positive real parts (so ``ė = −Λe`` decays on the
+    sliding surface) and a matrix ``K`` (``(m, m)``) eigenvalues with non-negative real parts; their entries may
+    be negative.
+    """
     for name in GAIN_NAMES:
         gain = getattr(gains, name)
         if is_schedule(gain) and name == "alpha":
@@ -234,11 +239,20 @@ def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
         v = coefficients(gain)  # a schedule lies between its smallest and largest coefficient
         if not np.all(np.isfinite(v)):
             raise ValueError(f"gain {name}={v.tolist()} is not finite")
-        if name != "alpha" and np.any(v < 0):
-            raise ValueError(f"gain {name}={v.tolist()} must be non-negative")
         expected = {"Lambda": mech.dof, "K": mech.m}.get(name)
+        matrix = bool(expected) and v.ndim == 2 and not is_schedule(gain)
         if expected and v.ndim and not is_schedule(gain) and v.shape != (expected, expected):
             raise ValueError(f"gain {name} has shape {v.shape}; {mech.name} needs a scalar or ({expected}, {expected})")
+        if matrix:
+            # a matrix gain: its eigenvalues take the place of the scalar's sign (docs/theory.md, "Matrix gains")
+            real = np.linalg.eigvals(v).real
+            if name == "Lambda" and not np.all(real > 0):
+                raise ValueError(f"gain Lambda={v.tolist()} has eigenvalues with real parts {real.tolist()}: the sliding "
+                                 "surface's error dynamics ė = −Λe decay only if every one is > 0")
+            if name == "K" and not np.all(real >= 0):
+                raise ValueError(f"gain K={v.tolist()} has eigenvalues with real parts {real.tolist()}: each must be ≥ 0")
+        elif name != "alpha" and np.any(v < 0):
+            raise ValueError(f"gain {name}={v.tolist()} must be non-negative")
     if np.any(coefficients(gains.Lambda) == 0) and (np.ndim(gains.Lambda) == 0 or is_schedule(gains.Lambda)):
         raise ValueError("gain Lambda=0 gives no position feedback: it must be > 0")
     if switching in ("sat", "tanh", "softsat") and not np.all(coefficients(gains.eps) > 0):

@@ -64,7 +64,7 @@ ELBOWS = (1.0, -1.0)
 P_START = (0.075, 0.30)
 """End-effector start of the default move [m] (above the middle of the base)."""
 P_TARGET = (0.0, 0.25)
-"""End-effector target of the default move [m] (down and to the left, 7.1 cm away)."""
+"""End-effector target of the default move [m] (down and to the left, 9.0 cm away)."""
 
 
 def _e(angle):

@@ -1,0 +1,163 @@
+"""The five-bar (two degrees of freedom): inverse kinematics, a reference from an end-effector path, the metrics
+for a vector q, and the closed loop with full 2 × 2 Λ and K against an independent numpy model
+(tests/reference/five_bar.py: its own terms, law and force loop).
+
+Cheap on purpose: one compilation of the closed loop (unfused; 0.3 s at dt = 2e-4 s), the rest small compiled functions.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmech as jm
+from jaxmech import metrics
+from jaxmech.mechanisms import five_bar
+from reference import five_bar as ref
+
+MECH = jm.mechanism("five_bar")
+
+
+@pytest.mark.parametrize("elbows", [(1.0, -1.0), (1.0, 1.0), (-1.0, -1.0), (-1.0, 1.0)])
+def test_inverse_kinematics_inverts_the_direct_kinematics(elbows):
+    """In each working mode, IK(P) places the end effector at P (direct kinematics of the engine, both assembly modes)."""
+    P = jnp.array(five_bar.P_START)
+
+    @jax.jit
+    def round_trip(mode):
+        mech = MECH.with_params(mode=mode)
+        q = five_bar.inverse_kinematics(P, mech.params, elbows)
+        return q, five_bar.end_effector(jm.full_coordinates(mech, q), mech.params)
+
+    hits = 0
+    for mode in (1.0, -1.0):
+        q, got = round_trip(mode)
+        # each working mode of this P is in one assembly mode: the other puts P at the circles' other intersection
+        hits += bool(np.abs(np.asarray(got) - np.asarray(P)).max() < 1e-14)
+    assert hits == 1
+    out = five_bar.inverse_kinematics(jnp.array([0.5, 0.5]), MECH.params, elbows)  # 0.71 m away: out of reach
+    assert np.all(np.isnan(np.asarray(out)))
+
+
+def test_trajectory_reference_differentiates_the_path():
+    """``reference.trajectory``: q̇_d, q̈_d by forward mode equal the derivatives of the IK of a circle, by finite
+    differences of q_d (central, h = 1e-5 s: error ~1e-9 relative)."""
+    circle = lambda t: jnp.array(five_bar.P_START) + 0.03 * jnp.stack([jnp.sin(4 * jnp.pi * t), 1 - jnp.cos(4 * jnp.pi * t)])  # noqa: E731
+    path = five_bar.joint_path(circle, MECH.params)
+    r = jm.reference.trajectory(path, 0.5, lambda_d=[5.0, 0.0])
+    np.testing.assert_allclose(r.q_start, MECH.geometry.q0, rtol=0, atol=1e-12)
+    evaluate = jax.jit(lambda t: jm.reference.evaluate(r, t))
+    h = 1e-5
+    for t in (0.05, 0.2, 0.37):
+        q, qd, qdd, lam_d = evaluate(t)
+        qp, qm = evaluate(t + h)[0], evaluate(t - h)[0]
+        np.testing.assert_allclose(qd, (qp - qm) / (2 * h), rtol=1e-7)
+        np.testing.assert_allclose(qdd, (qp - 2 * q + qm) / h**2, rtol=1e-4)
+        assert np.abs(np.asarray(qdd)).max() > 0.1
+        np.testing.assert_allclose(lam_d, [5.0, 0.0])
+    with pytest.raises(ValueError, match="path=3.0 must be a function"):
+        jm.reference.trajectory(3.0, 1.0)
+
+
+def test_metrics_for_a_vector_q_take_the_worst_coordinate():
+    """A hand-made two-coordinate record: coordinate 0 steps by 1.0 and settles at 0.3 s; coordinate 1 steps by 0.1
+    but is 0.05 off until 0.6 s, which is outside 2 % of the largest step (0.02) but inside 10 %."""
+    t = jnp.linspace(0.0, 1.0, 11)
+    q0 = jnp.where(t < 0.3, 0.5 * t, 1.0)
+    q1 = jnp.where(t < 0.6, 0.05, 0.1) + jnp.where(t == 0.0, -0.05, 0.0)
+    q = jnp.stack([q0, q1], axis=-1)
+    q_d = jnp.broadcast_to(jnp.array([1.0, 0.1]), q.shape)
+    tau = jnp.stack([jnp.where(t < 0.5, 1.0, -2.0), jnp.zeros_like(t) + 0.5], axis=-1)
+    s1 = jnp.stack([jnp.where(t < 0.4, 1.0, 0.0), jnp.where(t < 0.7, 0.5, 0.001)], axis=-1)
+    traj = type("T", (), dict(t=t, q=q, q_d=q_d, tau=tau, s1=s1, lam=jnp.zeros((11, 2)), lam_d=jnp.zeros((11, 2))))
+    assert float(metrics.settling_time(traj, 0.02)) == pytest.approx(0.6)
+    assert float(metrics.settling_time(traj, 0.1)) == pytest.approx(0.3)
+    assert float(metrics.steady_state_error(traj)) == 0.0
+    assert float(metrics.overshoot(traj)) == 0.0
+    assert float(metrics.peak_torque(traj)) == 2.0
+    assert float(metrics.torque_variation(traj)) == 3.0
+    assert float(metrics.reaching_time(traj, 1e-2)) == pytest.approx(0.7)
+
+
+# --- the closed loop against the independent model -------------------------------------------------------------
+
+LAMBDA = np.array([[6.0, 1.5], [-1.0, 5.0]])  # full, not symmetric
+K = np.array([[20.0, 4.0], [-3.0, 15.0]])
+EPS, ALPHA_BAR, ALPHA = 0.25, 1.0, 1.0  # ε: σ both inside and outside the layer on this run
+LAMBDA_D = np.array([5.0, -2.0])  # the pin force at P [N] (x, y), first leg on the second
+DT, T_FINAL, SAVE_EVERY, MOVE = 2e-4, 0.3, 100, 0.25
+PLANT = {"mP": 0.5 * 1.2, "mb1": five_bar.DEFAULTS["mb1"] * 0.8, "ma2": five_bar.DEFAULTS["ma2"] * 1.2}
+CONTROLLER = {"b2": 0.25 * 1.01}  # the controller's model: nominal masses, one distal length 1 % off
+QD0 = np.array([1.0, -1.0])  # moving at the start: σ starts outside the boundary layer
+
+
+def _quintic(q0, q1, T):
+    def desired(t):
+        s = min(t / T, 1.0)
+        inside = 1.0 if t < T else 0.0
+        h, dh, ddh = 10 * s**3 - 15 * s**4 + 6 * s**5, (30 * s**2 - 60 * s**3 + 30 * s**4) / T, (60 * s - 180 * s**2 + 120 * s**3) / T**2
+        return q0 + (q1 - q0) * h, (q1 - q0) * dh * inside, (q1 - q0) * ddh * inside
+    return desired
+
+
+@functools.lru_cache(maxsize=None)
+def _runs():
+    nominal = MECH
+    q0, q1 = np.array(nominal.geometry.q0), np.array(nominal.geometry.q_target)  # IK of P_START, P_TARGET
+    plant, controller = nominal.with_params(**PLANT), nominal.with_params(**CONTROLLER)
+    gains = jm.Gains(Lambda=LAMBDA, K=K, eps=EPS, alpha_bar=ALPHA_BAR, alpha=ALPHA)
+    traj = jm.simulate(plant, gains, jm.quintic(q0, q1, MOVE, lambda_d=LAMBDA_D), q0, QD0, T_FINAL, DT,
+                       controller=controller, save_every=SAVE_EVERY, step_check=False,
+                       fuse=False)  # unfused: 19 s of compilation instead of 51 (measured under load)
+    floats = lambda m: {k: float(v) for k, v in m.params.items()}  # noqa: E731
+    f = ref.closed_loop(floats(plant), floats(controller), LAMBDA, K, EPS, ALPHA_BAR, ALPHA, _quintic(q0, q1, MOVE), LAMBDA_D)
+    return traj, f, ref.rk4(f, q0, QD0, T_FINAL, DT, SAVE_EVERY), (floats(plant), floats(controller), q0, q1)
+
+
+def test_closed_loop_with_matrix_gains_is_the_reference_discrete_map():
+    """Same RK4, same dt: every saved field of the engine equals the independent model's to 1e-10 relative."""
+    traj, f, (t, q, qd, obs), (plant, controller, q0, q1) = _runs()
+    assert traj.status_message() == "ok"
+    np.testing.assert_allclose(np.asarray(traj.t), t, rtol=0, atol=1e-12)
+    want = {k: np.array([getattr(o, k) for o in obs]) for k in ("lam", "lam_c", "U", "tau", "s1")}
+    # not vacuous: the run moves most of the way, the force loop works, sat is both saturated and inside its layer,
+    # the controller's model error matters
+    assert np.all(np.abs(q[-1] - q0) > 0.5 * np.abs(q1 - q0))
+    assert np.abs(want["lam"] - LAMBDA_D).max() > 0.01
+    sigma = np.array([o.sigma for o in obs])
+    assert (np.abs(sigma) < EPS).any() and (np.abs(sigma) >= EPS).any()
+    exact = ref.closed_loop(plant, plant, LAMBDA, K, EPS, ALPHA_BAR, ALPHA, _quintic(q0, q1, MOVE), LAMBDA_D)
+    assert np.abs(exact(t[1], q[1], qd[1]).qdd - f(t[1], q[1], qd[1]).qdd).max() > 1e-3
+    err = {"q": np.abs(np.asarray(traj.q) - q).max() / np.abs(q).max(),
+           "qd": np.abs(np.asarray(traj.qd) - qd).max() / np.abs(qd).max()}
+    err.update({k: np.abs(np.asarray(getattr(traj, k)) - v).max() / np.abs(v).max() for k, v in want.items()})
+    assert all(v <= 1e-10 for v in err.values()), err
+
+
+def test_end_effector_move_settles_and_holds_the_pin_force():
+    """The move P_START → P_TARGET (9.0 cm) under full 2 × 2 gains, plant masses ±20 % and a 1 % length error in the
+    controller's model.  Measured at 0.3 s: the end effector 6.8 mm from the target (the wide layer ε = 0.25 leaves the
+    model error uncompensated: an offset), within 5 % of the step at 0.22 s, the pin force 0.027 N from λ_d."""
+    traj = _runs()[0]
+    P = five_bar.end_effector(traj.Q[-1], MECH.with_params(**PLANT).params)
+    assert float(jnp.linalg.norm(P - jnp.array(five_bar.P_TARGET))) < 1e-2
+    assert float(metrics.force_error_final(traj)) < 0.05
+    assert float(metrics.settling_time(traj, 0.05)) < 0.25
+
+
+def test_matrix_gains_are_checked_by_their_eigenvalues():
+    """Negative entries are fine where the eigenvalues are right; a Λ with an eigenvalue ≤ 0, a K with one < 0 or a
+    wrong shape is refused naming the value; as_dict writes a matrix as its rows."""
+    from jaxmech.simulate import check_gains
+
+    ok = jm.Gains(Lambda=np.array([[6.0, 1.5], [-1.0, 5.0]]), K=np.array([[20.0, 4.0], [-3.0, 15.0]]))
+    check_gains(ok, MECH)
+    assert ok.as_dict()["Lambda"] == [[6.0, 1.5], [-1.0, 5.0]]
+    with pytest.raises(ValueError, match=r"gain Lambda=\[\[1.0, 2.0\], \[2.0, 1.0\]\] has eigenvalues"):
+        check_gains(jm.Gains(Lambda=np.array([[1.0, 2.0], [2.0, 1.0]])), MECH)  # eigenvalues 3, −1
+    with pytest.raises(ValueError, match=r"gain K=.* has eigenvalues"):
+        check_gains(jm.Gains(K=np.array([[-1.0, 0.0], [0.0, 5.0]])), MECH)
+    with pytest.raises(ValueError, match=r"gain Lambda has shape \(3, 3\); five_bar needs a scalar or \(2, 2\)"):
+        check_gains(jm.Gains(Lambda=np.eye(3)), MECH)
