@@ -5,8 +5,6 @@ for a vector q, and the closed loop with full 2 × 2 Λ and K against an indepen
 Cheap on purpose: one compilation of the closed loop (unfused; 0.3 s at dt = 2e-4 s), the rest small compiled functions.
 """
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -102,7 +100,6 @@ def _quintic(q0, q1, T):
     return desired
 
 
-@functools.lru_cache(maxsize=None)
 def _runs():
     nominal = MECH
     q0, q1 = np.array(nominal.geometry.q0), np.array(nominal.geometry.q_target)  # IK of P_START, P_TARGET
@@ -117,7 +114,8 @@ def _runs():
 
 
 def test_closed_loop_with_matrix_gains_is_the_reference_discrete_map():
-    """Same RK4, same dt: every saved field of the engine equals the independent model's to 1e-10 relative."""
+    """Same RK4, same dt: every saved field of the engine equals the independent model's to 1e-10 relative; and the
+    end-effector move settles with the pin force held (one compilation for both)."""
     traj, f, (t, q, qd, obs), (plant, controller, q0, q1) = _runs()
     assert traj.status_message() == "ok"
     np.testing.assert_allclose(np.asarray(traj.t), t, rtol=0, atol=1e-12)
@@ -134,13 +132,9 @@ def test_closed_loop_with_matrix_gains_is_the_reference_discrete_map():
            "qd": np.abs(np.asarray(traj.qd) - qd).max() / np.abs(qd).max()}
     err.update({k: np.abs(np.asarray(getattr(traj, k)) - v).max() / np.abs(v).max() for k, v in want.items()})
     assert all(v <= 1e-10 for v in err.values()), err
-
-
-def test_end_effector_move_settles_and_holds_the_pin_force():
-    """The move P_START → P_TARGET (9.0 cm) under full 2 × 2 gains, plant masses ±20 % and a 1 % length error in the
-    controller's model.  Measured at 0.3 s: the end effector 6.8 mm from the target (the wide layer ε = 0.25 leaves the
-    model error uncompensated: an offset), within 5 % of the step at 0.22 s, the pin force 0.027 N from λ_d."""
-    traj = _runs()[0]
+    # the move P_START → P_TARGET (9.0 cm) under these gains, plant masses ±20 % and a 1 % length error in the
+    # controller's model.  Measured at 0.3 s: the end effector 6.8 mm from the target (the wide layer ε = 0.25 leaves
+    # the model error uncompensated: an offset), within 5 % of the step from 0.22 s, the pin force 0.027 N from λ_d
     P = five_bar.end_effector(traj.Q[-1], MECH.with_params(**PLANT).params)
     assert float(jnp.linalg.norm(P - jnp.array(five_bar.P_TARGET))) < 1e-2
     assert float(metrics.force_error_final(traj)) < 0.05
@@ -161,3 +155,38 @@ def test_matrix_gains_are_checked_by_their_eigenvalues():
         check_gains(jm.Gains(K=np.array([[-1.0, 0.0], [0.0, 5.0]])), MECH)
     with pytest.raises(ValueError, match=r"gain Lambda has shape \(3, 3\); five_bar needs a scalar or \(2, 2\)"):
         check_gains(jm.Gains(Lambda=np.eye(3)), MECH)
+
+
+def test_step_check_for_two_dof_against_the_reference_linearisation():
+    """On the sliding surface (σ = 0: sat in its layer) the engine's linearisation equals central differences of the
+    independent model's q̈; its fastest decaying rate is that of the 4 × 4 J = [[0, I], [Fq, Fv]] (numpy eigenvalues)
+    and its safe RK4 step is where |R(dt μ)| of that J's decaying modes crosses 1."""
+    from jaxmech import closed_loop, stability
+
+    q0, q1 = np.array(MECH.geometry.q0), np.array(MECH.geometry.q_target)
+    plant, controller = MECH.with_params(**PLANT), MECH.with_params(**CONTROLLER)
+    gains = jm.Gains(Lambda=LAMBDA, K=K, eps=0.05, alpha_bar=ALPHA_BAR, alpha=ALPHA)
+    system = closed_loop.ClosedLoop(plant, controller, gains, jm.quintic(q0, q1, MOVE, lambda_d=LAMBDA_D), None)
+    t = 0.1
+    desired = _quintic(q0, q1, MOVE)
+    q_d, qd_d, _ = desired(t)
+    q = q_d + np.array([0.01, -0.02])
+    qd = qd_d - LAMBDA @ (q - q_d)  # s1 = 0
+    lin = jax.jit(stability.linearization)(system, t, jnp.asarray(q), jnp.asarray(qd))
+    floats = lambda m: {k: float(v) for k, v in m.params.items()}  # noqa: E731
+    f = ref.closed_loop(floats(plant), floats(controller), LAMBDA, K, 0.05, ALPHA_BAR, ALPHA, desired, LAMBDA_D)
+    assert abs(f(t, q, qd).sigma) < 1e-12
+    h = 1e-7
+    Fq = np.stack([(f(t, q + h * e, qd).qdd - f(t, q - h * e, qd).qdd) / (2 * h) for e in np.eye(2)], axis=1)
+    Fv = np.stack([(f(t, q, qd + h * e).qdd - f(t, q, qd - h * e).qdd) / (2 * h) for e in np.eye(2)], axis=1)
+    np.testing.assert_allclose(lin.Fq, Fq, rtol=1e-5, atol=1e-5 * np.abs(Fq).max())
+    np.testing.assert_allclose(lin.Fv, Fv, rtol=1e-5, atol=1e-5 * np.abs(Fv).max())
+    mu = np.linalg.eigvals(np.block([[np.zeros((2, 2)), np.eye(2)], [Fq, Fv]]))
+    decaying = mu[mu.real < 0]
+    rate = np.abs(decaying).max()
+    assert rate > 100.0  # the layer's mode, far faster than Λ
+    np.testing.assert_allclose(float(stability.fast_rate(lin.Fq, lin.Fv)), rate, rtol=1e-5)
+    safe = float(jax.jit(stability.safe_dt, static_argnums=0)("rk4", lin.Fq, lin.Fv, 1.0))
+    R = lambda z: 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24  # noqa: E731  RK4's stability function
+    assert np.abs(R(0.999 * safe * decaying)).max() <= 1 + 1e-6
+    assert np.abs(R(1.001 * safe * decaying)).max() > 1
