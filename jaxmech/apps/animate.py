@@ -70,7 +70,8 @@ def animate(mech, traj, path, fps: float, title: str = "") -> Path:
             sliders.set_data(sxy[:, 0], sxy[:, 1])
             for tr, s in zip(traces, mech.geometry.sliders):
                 tr.set_data(pts[s][: i + 1, 0], pts[s][: i + 1, 1])
-        clock.set_text(f"t = {t[i]:.3f} s   θ = {float(traj.q[i, 0]):.3f} rad")
+        angles = ", ".join(f"{float(v):.3f}" for v in traj.q[i])
+        clock.set_text(f"t = {t[i]:.3f} s   θ = {angles} rad")
         return [*lines, joints, sliders, *traces, clock]
 
     anim = FuncAnimation(fig, draw, frames=len(idx), blit=False)

@@ -70,6 +70,38 @@ def _param_pair(text: str):
         raise argparse.ArgumentTypeError(f"--param {text!r}: {v!r} is not a number") from None
 
 
+def _floats(text: str):
+    """``"1.2"`` -> 1.2; ``"2.26,0.88"`` -> (2.26, 0.88): one value per independent coordinate (or constraint)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number or a comma-separated list of numbers") from None
+    return values[0] if len(values) == 1 else values
+
+
+def _gain_value(text: str):
+    """``"5"`` -> 5.0; ``"6,1.5;-1,5"`` -> the 2 × 2 matrix with rows (6, 1.5) and (−1, 5) (a matrix gain: Λ, K)."""
+    import numpy as np
+
+    try:
+        rows = [[float(v) for v in row.split(",")] for row in text.split(";")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number or a matrix 'a,b;c,d'") from None
+    if len(rows) == 1 and len(rows[0]) == 1:
+        return rows[0][0]
+    if len({len(r) for r in rows}) != 1 or len(rows) != len(rows[0]):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a square matrix 'a,b;c,d' (rows separated by ';')")
+    return np.array(rows)
+
+
+def _gain_text(value) -> str:
+    """A gain for a title: ``5`` or ``[[6, 1.5], [-1, 5]]``."""
+    import numpy as np
+
+    v = np.asarray(value, float)
+    return f"{float(v):g}" if v.ndim == 0 else str(np.round(v, 4).tolist())
+
+
 def _add_mechanism(parser, names):
     parser.add_argument("mechanism", metavar="MECH", help=f"one of: {', '.join(names)}")
 
@@ -82,7 +114,9 @@ def _add_gains(parser, names=("Lambda", "K", "eps", "alpha_bar", "alpha")):
     for name in names:
         text, flag = GAIN_HELP[name]
         default = getattr(Gains(), name)
-        group.add_argument(f"--{flag}", dest=name, type=float, default=default, help=f"{text} (default {default:g})")
+        kind = _gain_value if name in ("Lambda", "K") else float
+        matrix = "; a matrix as 'a,b;c,d'" if name in ("Lambda", "K") else ""
+        group.add_argument(f"--{flag}", dest=name, type=kind, default=default, help=f"{text} (default {default:g}{matrix})")
     return group
 
 
@@ -129,14 +163,16 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--reference", choices=["setpoint", "quintic", "periodic"], default="setpoint",
                      help="setpoint: constant target; quintic: smooth move q0 → target in --duration; periodic: "
                           "target + amplitude·sin(2πt/period) (default setpoint)")
-    ref.add_argument("--q0", type=float, default=None, help="initial crank angle [rad] (default: the paper's)")
-    ref.add_argument("--qd0", type=float, default=0.0, help="initial crank rate [rad/s] (default 0)")
-    ref.add_argument("--target", type=float, default=None, help="target crank angle θ_d [rad] (default: the paper's)")
+    ref.add_argument("--q0", type=_floats, default=None,
+                     help="initial crank angle [rad] (default: the paper's); several coordinates as 'a,b' (five_bar)")
+    ref.add_argument("--qd0", type=_floats, default=0.0, help="initial crank rate [rad/s] (default 0; 'a,b' for several)")
+    ref.add_argument("--target", type=_floats, default=None,
+                     help="target crank angle θ_d [rad] (default: the paper's); 'a,b' for several")
     ref.add_argument("--duration", type=float, default=0.5, help="quintic move time [s] (default 0.5)")
     ref.add_argument("--amplitude", type=float, default=0.2, help="periodic amplitude [rad] (default 0.2)")
     ref.add_argument("--period", type=float, default=1.0, help="periodic period [s] (default 1)")
-    ref.add_argument("--lambda-d", type=float, default=paper.LAMBDA_D,
-                     help=f"desired multiplier λ_d [N] (default {paper.LAMBDA_D:g})")
+    ref.add_argument("--lambda-d", type=_floats, default=paper.LAMBDA_D,
+                     help=f"desired multiplier λ_d [N] (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     ld = s.add_argument_group("loads on the sliders")
     ld.add_argument("--slider-force", type=float, default=0.0,
                     help="known force along +x on every slider (P, F_E, F_C), compensated by the controller [N]")
@@ -195,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
                         epilog=EPILOG_UNITS)
     _add_mechanism(an, names)
     _add_gains(an, ("Lambda", "K", "eps"))
-    an.add_argument("--target", type=float, default=None, help="θ_d [rad] (default: the paper's)")
+    an.add_argument("--target", type=_floats, default=None, help="θ_d [rad] (default: the paper's); 'a,b' for several")
     an.add_argument("--t-final", type=float, default=1.5, help="simulated time [s] (default 1.5)")
     an.add_argument("--fps", type=float, default=20.0, help="frames per second of simulated time (default 20)")
     an.add_argument("--out", default="motion.gif", help="GIF to write; its folder must exist (default motion.gif)")
@@ -318,16 +354,22 @@ def _cmd_models(args) -> int:
         Q = kinematics.full_coordinates(mech, q)
         print(f"== {name}: {geo.description}")
         print("   params: " + ", ".join(f"{k}={float(v):.6g}" for k, v in mech.params.items()))
-        print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {geo.coordinates[-1]} = {geo.q0[0]}")
+        at = ", ".join(f"{c} = {v}" for c, v in zip(geo.coordinates[geo.n_dependent:], geo.q0))
+        print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {at}")
         print(f"   M(Q) =\n{np.asarray(terms.mass_matrix(mech, Q))}")
-        print(f"   L = {np.asarray(kinematics.velocity_map(mech, q))[:, 0]},  A = LᵀML = "
-              f"{float(terms.reduced_inertia(mech, q)[0, 0]):.6g} kg·m²")
+        L, A = np.asarray(kinematics.velocity_map(mech, q)), np.asarray(terms.reduced_inertia(mech, q))
+        if geo.dof == 1:
+            print(f"   L = {L[:, 0]},  A = LᵀML = {float(A[0, 0]):.6g} kg·m²")
+        else:
+            print(f"   L =\n{L}\n   A = LᵀML [kg·m²] =\n{A}")
         print(f"   N_G = {np.asarray(terms.gravity_vector(mech, Q))},  λ at rest (U = 0) = "
-              f"{np.asarray(multipliers(mech, q, jnp.zeros(1), jnp.zeros(mech.n)))} N")
+              f"{np.asarray(multipliers(mech, q, jnp.zeros(geo.dof), jnp.zeros(mech.n)))} N")
     return 0
 
 
 def _cmd_simulate(args) -> int:
+    import numpy as np
+
     from .. import metrics
     from ..convergence import REFINE, compare
     from ..io import write_json, write_npz
@@ -340,9 +382,15 @@ def _cmd_simulate(args) -> int:
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
     geo = mech.geometry
-    q0 = geo.q0[0] if args.q0 is None else args.q0
-    target = geo.q_target[0] if args.target is None else args.target
-    check_assembly(mech, [q0])
+    one = lambda x: x[0] if len(x) == 1 else list(x)  # noqa: E731  a float for one coordinate
+    q0 = one(geo.q0) if args.q0 is None else args.q0
+    target = one(geo.q_target) if args.target is None else args.target
+    qd0 = args.qd0 if np.ndim(args.qd0) or geo.dof == 1 else [args.qd0] * geo.dof
+    for what, v in (("q0", q0), ("target", target), ("qd0", qd0)):
+        if np.size(v) != geo.dof:
+            raise ValueError(f"--{what} {v}: {mech.name} has {geo.dof} independent coordinate(s) "
+                             f"{geo.coordinates[geo.n_dependent:]}")
+    check_assembly(mech, np.atleast_1d(q0))
     if args.reference == "setpoint":
         ref = setpoint(target, args.lambda_d)
     elif args.reference == "quintic":
@@ -366,7 +414,8 @@ def _cmd_simulate(args) -> int:
     n_steps = round(args.t_final / dt)
     print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps) ...",
           file=sys.stderr)
-    run = lambda h, k: simulate(mech, gains, ref, [q0], [args.qd0], args.t_final, h, regressor=args.regressor,  # noqa: E731
+    run = lambda h, k: simulate(mech, gains, ref, np.atleast_1d(q0), np.atleast_1d(qd0), args.t_final, h,  # noqa: E731
+                                regressor=args.regressor,
                                 switching=args.switching, integrator=args.integrator, save_every=k, loads=loads)
     traj = run(dt, save_every)
     check = None
@@ -389,8 +438,9 @@ def _cmd_simulate(args) -> int:
     write_npz(out / "trajectory.npz", status=traj.status, t_status=traj.t_status, **fields)
     write_json(out / "summary.json", summary)
     panels = ["theta", "tau", "s1", "lam"] + (["xB" if geo.sliders[0] == "B" else "xC"] if geo.sliders else []) + ["f1"]
-    panel_figure(out / "response.png", f"{mech.name}: Λ = {gains.Lambda:g}, K = {gains.K:g}, ε = {gains.eps:g}", panels,
-                 [(mech.name, traj)], {"theta": target, "lam": args.lambda_d})
+    lines = {k: v for k, v in (("theta", target), ("lam", args.lambda_d)) if np.ndim(v) == 0}  # scalars: dashed lines
+    panel_figure(out / "response.png", f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, "
+                 f"ε = {gains.eps:g}", panels, [(mech.name, traj)], lines)
     m = summary["metrics"]
     print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
           f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
@@ -480,6 +530,8 @@ def _cmd_montecarlo(args) -> int:
 
 
 def _cmd_animate(args) -> int:
+    import numpy as np
+
     from .. import paper
     from ..mechanisms import mechanism
     from ..reference import setpoint
@@ -495,14 +547,17 @@ def _cmd_animate(args) -> int:
         raise ValueError(f"output folder {str(out.parent)!r} is not writable")
     mech = mechanism(args.mechanism)
     geo = mech.geometry
-    target = geo.q_target[0] if args.target is None else args.target
+    target = (geo.q_target[0] if geo.dof == 1 else list(geo.q_target)) if args.target is None else args.target
+    if np.size(target) != geo.dof:
+        raise ValueError(f"--target {target}: {mech.name} has {geo.dof} independent coordinate(s)")
     gains = _gains(args)
     check_gains(gains, mech)
     dt = suggested_dt(mech, geo.q0, target, gains=gains)
     frame_steps = max(1, round(1.0 / (args.fps * dt)))
     t_final = max(1, round(args.t_final / dt) // frame_steps) * frame_steps * dt
     traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps)
-    animate(mech, traj, out, fps=args.fps, title=f"{mech.name}: Λ = {gains.Lambda:g}, K = {gains.K:g}, ε = {gains.eps:g}")
+    animate(mech, traj, out, fps=args.fps,
+            title=f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, ε = {gains.eps:g}")
     print(f"wrote {out} ({len(traj.t)} frames)")
     return 0
 
