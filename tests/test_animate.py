@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -28,6 +30,24 @@ def test_frames_keep_link_lengths_and_guides(name):
         y = {"L": p.get("L"), "f": p.get("f"), "h+f": p.get("h", 0) + p.get("f", 0)}.get(y, y)
         np.testing.assert_allclose(pts[s][:, 1], y, atol=1e-9)
     assert np.ptp(pts[mech.geometry.links[0][1]][:, 0]) > 1e-3  # it really moves
+
+
+def test_five_bar_frames_keep_link_lengths_and_a_gif_is_written(tmp_path):
+    """Two angles: the frames of a swept pair (θ1, θ2) keep every link's length; the GIF's clock shows both angles."""
+    mech = jm.mechanism("five_bar")
+    t = np.linspace(0.0, 0.2, 5)
+    q = np.asarray(mech.geometry.q0) + np.outer(t, [1.0, -0.5])
+    Q = jax.vmap(lambda q_: jm.full_coordinates(mech, q_))(jnp.asarray(q))
+    traj = type("T", (), dict(t=t, q=q, Q=Q))
+    pts = frames(mech, traj)
+    p = mech.params
+    want = {("O1", "A"): p["a1"], ("A", "P"): p["b1"], ("O2", "B"): p["a2"], ("B", "P"): p["b2"], ("O1", "O2"): p["d"]}
+    for (a, b), length in want.items():
+        np.testing.assert_allclose(np.linalg.norm(pts[a] - pts[b], axis=1), length, rtol=0, atol=1e-12)
+    assert np.ptp(pts["P"][:, 0]) > 1e-3
+    from PIL import Image
+
+    assert Image.open(animate(mech, traj, tmp_path / "f.gif", fps=20)).n_frames == len(t)
 
 
 def test_gif_is_written_atomically(tmp_path):
