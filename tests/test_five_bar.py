@@ -190,3 +190,27 @@ def test_step_check_for_two_dof_against_the_reference_linearisation():
     R = lambda z: 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24  # noqa: E731  RK4's stability function
     assert np.abs(R(0.999 * safe * decaying)).max() <= 1 + 1e-6
     assert np.abs(R(1.001 * safe * decaying)).max() > 1
+
+
+def test_matrix_entries_are_tunable_values():
+    """Λ_ij, K_ij as tunables: the round trip z ↔ gains keeps a full initial matrix; a scalar initial gain is that
+    multiple of the identity; off-diagonal bounds are linear and may be negative; bad names and bounds are refused."""
+    from tuning import params
+
+    names = ("Lambda_11", "Lambda_12", "Lambda_21", "Lambda_22", "K_11", "K_12", "K_21", "K_22", "eps", "alpha_bar")
+    bounds = params.check(names, None)
+    assert bounds["Lambda_12"] == params.OFF_DIAGONAL_BOUNDS["Lambda"] and bounds["Lambda_11"] == params.DEFAULT_BOUNDS["Lambda"]
+    init = jm.Gains(Lambda=LAMBDA, K=K, eps=0.25)
+    z = params.from_gains(init, names, bounds)
+    assert z.shape == (10,)
+    g = params.to_gains(z, names, bounds, init)
+    np.testing.assert_allclose(g.Lambda, LAMBDA, rtol=1e-12)
+    np.testing.assert_allclose(g.K, K, rtol=1e-12)
+    g = params.to_gains(params.from_gains(jm.Gains(), names, bounds), names, bounds, jm.Gains())
+    np.testing.assert_allclose(g.Lambda, 5.0 * np.eye(2), atol=1e-12)
+    moved = params.to_gains(z.at[1].set(z[1] + 1.0), names, bounds, init)  # Λ_12 only
+    assert float(moved.Lambda[0, 1]) != LAMBDA[0, 1] and np.allclose(np.asarray(moved.Lambda)[[0, 1, 1], [0, 0, 1]], LAMBDA[[0, 1, 1], [0, 0, 1]])
+    with pytest.raises(ValueError, match="Lambda_12 is named twice"):
+        params.check(("Lambda", "Lambda_12"), None)
+    with pytest.raises(ValueError, match="diagonal entry of Lambda needs a lower bound > 0, not -1.0"):
+        params.check(("Lambda_11",), {"Lambda_11": (-1.0, 2.0)})

@@ -17,6 +17,11 @@ With ``e(t) = q(t) − q_d(t_end)``, the step ``Δ = q_d(t_end) − q(0)``, samp
 * ``chattering`` smooth total variation ``Σ_k (sqrt(Δτ_k² + δ²) − δ)`` [N·m], ``δ = 1e-3``
 * ``torque_limit`` ``softplus(β(max_soft|τ| − τ_max))/β`` with ``max_soft`` a log-sum-exp [N·m]
   (zero well below the limit; needs ``torque_limit``)
+
+With several independent coordinates (the five-bar) ``|e|`` is the worst coordinate's ``max_i |e_i|``, ``|Δ|`` the
+largest step ``max_i |Δ_i|`` (as in :mod:`jaxmech.metrics`), the squared terms (``itse``, ``overshoot``,
+``steady_state``) sum over the coordinates and the torque terms over the actuators; with one coordinate every
+term is the scalar one.
 """
 
 from __future__ import annotations
@@ -41,25 +46,27 @@ PRESETS = {
 def _terms(traj, band, smooth, torque_limit):
     t = traj.t
     h = t[..., 1] - t[..., 0]
-    target = traj.q_d[..., -1, 0]
-    step = target - traj.q[..., 0, 0]
-    e = traj.q[..., :, 0] - target[..., None]
-    absstep = jnp.abs(step)[..., None]
-    soft_outside = lambda err: h * jnp.sum(jax.nn.sigmoid((jnp.abs(err) - band * absstep) / (smooth * absstep)), axis=-1)  # noqa: E731
+    target = traj.q_d[..., -1, :]  # (..., k)
+    step = target - traj.q[..., 0, :]
+    e = traj.q - target[..., None, :]  # (..., T, k)
+    absstep = jnp.max(jnp.abs(step), axis=-1)[..., None]  # ‖Δ‖_∞, (..., 1)
+    worst = lambda err: jnp.max(jnp.abs(err), axis=-1)  # noqa: E731  the worst coordinate (|e| for one)
+    soft_outside = lambda err: h * jnp.sum(jax.nn.sigmoid((worst(err) - band * absstep) / (smooth * absstep)), axis=-1)  # noqa: E731
     out = {
         "settling": soft_outside(e),
-        "settling_final": soft_outside(traj.q[..., :, 0] - traj.q[..., -1:, 0]),
-        "itse": h * jnp.sum(t * (e / absstep) ** 2, axis=-1),
-        "overshoot": h * jnp.sum(jax.nn.relu(e * jnp.sign(step)[..., None] / absstep) ** 2, axis=-1) / t[..., -1],
-        "steady_state": (e[..., -1] / jnp.abs(step)) ** 2,
+        "settling_final": soft_outside(traj.q - traj.q[..., -1:, :]),
+        "itse": h * jnp.sum(t * jnp.sum(e**2, axis=-1) / absstep**2, axis=-1),
+        "overshoot": h * jnp.sum(jnp.sum(jax.nn.relu(e * jnp.sign(step)[..., None, :] / absstep[..., None]) ** 2, axis=-1),
+                                 axis=-1) / t[..., -1],
+        "steady_state": jnp.sum(e[..., -1, :] ** 2, axis=-1) / absstep[..., 0] ** 2,
         "force_error": jnp.sqrt(jnp.mean(jnp.sum((traj.lam - traj.lam_d) ** 2, axis=-1), axis=-1))
         / jnp.maximum(jnp.max(jnp.abs(traj.lam_d), axis=(-1, -2)), 1.0),
-        "effort": h * jnp.sum(traj.tau[..., 0] ** 2, axis=-1),
-        "chattering": jnp.sum(jnp.sqrt(jnp.diff(traj.tau[..., 0], axis=-1) ** 2 + 1e-6) - 1e-3, axis=-1),
+        "effort": h * jnp.sum(traj.tau ** 2, axis=(-2, -1)),
+        "chattering": jnp.sum(jnp.sqrt(jnp.diff(traj.tau, axis=-2) ** 2 + 1e-6) - 1e-3, axis=(-2, -1)),
     }
     if torque_limit is not None:
         beta = 200.0 / torque_limit
-        peak = jax.nn.logsumexp(beta * jnp.abs(traj.tau[..., 0]), axis=-1) / beta
+        peak = jax.nn.logsumexp(beta * jnp.abs(traj.tau), axis=(-2, -1)) / beta
         out["torque_limit"] = jax.nn.softplus(beta * (peak - torque_limit)) / beta
     return out
 

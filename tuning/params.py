@@ -23,6 +23,14 @@ Many values (``name[n]``, ``n`` tuned numbers each):
   ``p_i = Σ_{j≤i} w_j / Σ w``, ``i = 0 … n−2``, increasing, so the move is monotone.  The weights' common scale does not
   matter (one flat direction); tuning starts from equal weights.
 
+Matrix entries (several degrees of freedom): ``Lambda_ij`` and ``K_ij`` (1-based row ``i`` and column
+``j``, e.g. ``Lambda_12``) tune one entry of a matrix gain, each a scalar tunable.  The matrix has the size of
+the largest index named (or of the initial gain, if that is a matrix); the entries not named keep the initial
+gain's (a scalar initial gain is that multiple of the identity).  A diagonal entry has the gain's bounds and
+transform; an off-diagonal one :data:`OFF_DIAGONAL_BOUNDS`, on a linear scale (it may be negative).  So a
+full 2 × 2 ``Λ`` and ``K`` are the eight names ``Lambda_11 … Lambda_22, K_11 … K_22``.  Bounds do not keep
+``Λ``'s eigenvalues in the right half-plane: a tuned run whose ``Λ`` leaves it diverges and scores badly.
+
 ``eps_floor = ρ`` (optional, :func:`to_gains`) bounds the boundary layer below by what the
 step resolves: the law gets ``max(ε, ρ ᾱ)`` (coefficient by coefficient for schedules, which
 bounds them pointwise: they share the B-spline basis), so ``ε/ᾱ ≥ ρ``; a gain above the floor is unchanged
@@ -47,6 +55,8 @@ TUNABLE = GAINS + ("move_time",)
 VECTORS = GAINS + ("move_knots",)  # may be named as name[n]
 DEFAULT_BOUNDS = {"Lambda": (0.5, 50.0), "K": (0.0, 500.0), "eps": (0.01, 10.0), "alpha_bar": (0.1, 10.0),
                   "move_time": (0.05, 2.0), "move_knots": (0.01, 1.0)}
+OFF_DIAGONAL_BOUNDS = {"Lambda": (-20.0, 20.0), "K": (-200.0, 200.0)}
+MATRIX_GAINS = ("Lambda", "K")
 MOVE_TIME_INIT = 0.5  # [s], where tuning starts move_time unless told otherwise
 
 
@@ -54,6 +64,18 @@ def split(name: str):
     """``"Lambda[12]" -> ("Lambda", 12)``; ``"Lambda" -> ("Lambda", None)``."""
     m = re.fullmatch(r"([A-Za-z_]+)\[(\d+)\]", name)
     return (m.group(1), int(m.group(2))) if m else (name, None)
+
+
+def entry(name: str):
+    """``"Lambda_12" -> ("Lambda", 0, 1)`` (0-based row and column); ``None`` for any other name."""
+    m = re.fullmatch(r"(Lambda|K)_([1-9])([1-9])", name)
+    return (m.group(1), int(m.group(2)) - 1, int(m.group(3)) - 1) if m else None
+
+
+def base_name(name: str) -> str:
+    """The gain a tunable name sets: ``"Lambda_12" -> "Lambda"``, ``"Lambda[8]" -> "Lambda"``."""
+    e = entry(name)
+    return e[0] if e else split(name)[0]
 
 
 def size(name: str) -> int:
@@ -75,10 +97,26 @@ def check(names, bounds) -> dict:
     out = {}
     seen = set()
     for full in names:
+        e = entry(full)
+        if e is not None:
+            n, i, j = e
+            if n in seen or full in seen:
+                raise ValueError(f"{full} is named twice (or with {n} itself) in {', '.join(names)}")
+            seen.add(full)
+            seen.add(n + "_entries")
+            default = DEFAULT_BOUNDS[n] if i == j else OFF_DIAGONAL_BOUNDS[n]
+            lo, hi = (bounds or {}).get(full, default)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"bounds for {full}: lower {lo} must be < upper {hi}")
+            if i == j and n == "Lambda" and not lo > 0:
+                raise ValueError(f"bounds for {full}: a diagonal entry of Lambda needs a lower bound > 0, not {lo}")
+            out[full] = (float(lo), float(hi))
+            continue
         n, k = split(full)
         if not ((k is None and n in TUNABLE) or (k is not None and n in VECTORS)):
-            raise ValueError(unknown_name("gain", full, TUNABLE + tuple(v + "[n]" for v in VECTORS)))
-        if n in seen:
+            raise ValueError(unknown_name("gain", full, TUNABLE + tuple(v + "[n]" for v in VECTORS)
+                                          + ("Lambda_ij", "K_ij")))
+        if n in seen or n + "_entries" in seen:
             raise ValueError(f"{n} is named twice in {', '.join(names)}")
         seen.add(n)
         if k is not None and n in GAINS and k < schedules.MIN_COEFFICIENTS:
@@ -97,7 +135,7 @@ def check(names, bounds) -> dict:
 
 
 def _log_scale(name, lo):
-    return lo > 0 and split(name)[0] != "K"
+    return lo > 0 and base_name(name) != "K"
 
 
 def values(z, names, bounds) -> dict:
@@ -121,7 +159,19 @@ def to_gains(z, names, bounds, base: Gains, domain=None, eps_floor=None) -> Gain
     ``eps_floor = ρ`` raises ``ε`` to at least ``ρ ᾱ`` (see the module docstring).
     """
     gains = {k: getattr(base, k) for k in GAIN_NAMES}
-    for full, v in values(z, names, bounds).items():
+    vals = values(z, names, bounds)
+    for n in MATRIX_GAINS:  # matrix entries: the initial gain as a matrix of the largest size named, entries replaced
+        entries = {e[1:]: vals[full] for full in names if (e := entry(full)) and e[0] == n}
+        if entries:
+            initial = jnp.asarray(gains[n], float)
+            size_ = max([max(ij) + 1 for ij in entries] + [initial.shape[0] if initial.ndim == 2 else 1])
+            matrix = initial if initial.ndim == 2 else initial * jnp.eye(size_)
+            for (i, j), v in entries.items():
+                matrix = matrix.at[i, j].set(v)
+            gains[n] = matrix
+    for full, v in vals.items():
+        if entry(full):
+            continue
         n, k = split(full)
         if n not in GAINS:
             continue
@@ -187,7 +237,11 @@ def from_gains(gains: Gains, names, bounds, move_time: float | None = None):
     for full in names:
         n, k = split(full)
         lo, hi = bounds[full]
-        if n in GAINS:
+        if entry(full):
+            n, i, j = entry(full)
+            g = np.asarray(getattr(gains, n), float)
+            v = [float(g[i, j]) if g.ndim == 2 else (float(g) if i == j else 0.0)]
+        elif n in GAINS:
             g = getattr(gains, n)
             v = [float(x) for x in schedules.coefficients(g).reshape(-1)]
             if k is not None and len(v) == 1:
