@@ -142,7 +142,7 @@ class MonteCarloResult:
     t_status: np.ndarray
     rejected: np.ndarray
     t_envelope: np.ndarray
-    theta: np.ndarray  # decimated θ(t) per sample, (n, ENVELOPE_POINTS)
+    theta: np.ndarray  # decimated θ(t) per sample, (n, ENVELOPE_POINTS): the first independent coordinate (θ1)
     tau: np.ndarray
     lam: np.ndarray  # (n, ENVELOPE_POINTS, m)
     summary: dict = field(default_factory=dict)

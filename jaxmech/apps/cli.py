@@ -629,12 +629,13 @@ def _cmd_tune(args) -> int:
                                       "step_check": {"training": result.step_check, "before": before_check.as_dict(),
                                                      "after": after_check.as_dict()}})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
-                 [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": paper.LAMBDA_D})
+                 [("paper gains", before), ("tuned", after)],
+                 {"theta": geo.q_target[0], "lam": paper.LAMBDA_D} if geo.dof == 1 else {"lam": paper.LAMBDA_D})
     loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
     move = f", move_time={float(result.reference.duration):.4g} s" if result.reference.kind != ref.kind else ""
-    shown = {k: (f"{v:.4g}" if isinstance(v, float) else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]")
-             for k, v in gains.items()}
+    shown = {k: (f"{v:.4g}" if isinstance(v, float) else _gain_text(v) if isinstance(v, list)
+                 else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]") for k, v in gains.items()}
     print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v}' for k, v in shown.items())}{move}")
     train = result.step_check
     print(f"training step check (best iterate's losses at dt = {train['dt']:g} s against {train['refined_dt']:g} s): "

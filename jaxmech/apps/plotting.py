@@ -13,16 +13,22 @@ import numpy as np  # noqa: E402
 
 from ..io import atomic_path  # noqa: E402
 
-# what each panel shows: (label, function of a trajectory -> (T,) array, y-axis label)
+
+def _columns(x):
+    """``(T,)`` for one column (one curve, as before), ``(T, k)`` for several (one curve each: θ1, θ2 …)."""
+    return x[:, 0] if x.shape[1] == 1 else x
+
+
+# what each panel shows: (label, function of a trajectory -> (T,) or (T, k) array, y-axis label)
 PANELS = {
-    "theta": ("θ", lambda tr: tr.q[:, 0], "θ [rad]"),
+    "theta": ("θ", lambda tr: _columns(tr.q), "θ [rad]"),
     "theta1": ("θ1", lambda tr: tr.q[:, 0], "θ1 [rad]"),
     "theta2": ("θ2", lambda tr: tr.Q[:, 1], "θ2 [rad]"),
     "theta5": ("θ5", lambda tr: tr.Q[:, 0], "θ5 [rad]"),
     "xB": ("x_B", lambda tr: tr.x[:, 0], "x_B [m]"),
     "xC": ("x_C", lambda tr: tr.x[:, -1], "x_C [m]"),
-    "tau": ("τ", lambda tr: tr.tau[:, 0], "τ [N·m]"),
-    "s1": ("s1", lambda tr: tr.s1[:, 0], "s1 [rad/s]"),
+    "tau": ("τ", lambda tr: _columns(tr.tau), "τ [N·m]"),
+    "s1": ("s1", lambda tr: _columns(tr.s1), "s1 [rad/s]"),
     "lam_c": ("λ_c", lambda tr: tr.lam_c, "λ_c [N]"),
     "lam": ("λ", lambda tr: tr.lam, "λ [N]"),
     "f1": ("f1", lambda tr: tr.f[:, 0], "f1 [N]"),
