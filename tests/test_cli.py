@@ -94,9 +94,10 @@ def test_failed_simulation_exits_1_and_keeps_data(tmp_path):
 def test_models_prints_every_mechanism(capsys):
     assert main(["models"]) == 0
     text = capsys.readouterr().out
-    for name in ("slider_crank", "quick_return", "toggle", "four_bar"):
+    for name in ("slider_crank", "quick_return", "toggle", "four_bar", "five_bar"):
         assert f"== {name}" in text
     assert "5.788" in text  # slider-crank λ at rest (paper formulation)
+    assert "at theta1 = 2.26409" in text and "theta2 = 0.87750" in text  # the five-bar's two angles
 
 
 def test_help_explains_units():

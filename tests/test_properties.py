@@ -63,7 +63,7 @@ def test_property5_lt_phiq_t_is_zero(name, rng):
 def test_mass_matrix_positive_definite_and_on_manifold(name, rng):
     mech = jm.mechanism(name)
     q, _ = random_states(name, rng, 64)
-    eig = jax.vmap(lambda q_: jnp.linalg.eigvalsh(jm.mass_matrix(mech, jm.full_coordinates(mech, q_))))(q)
+    eig = jax.jit(jax.vmap(lambda q_: jnp.linalg.eigvalsh(jm.mass_matrix(mech, jm.full_coordinates(mech, q_)))))(q)
     assert float(eig.min()) > 0
-    res = jax.vmap(lambda q_: jm.constraint(mech, jm.full_coordinates(mech, q_)))(q)
+    res = jax.jit(jax.vmap(lambda q_: jm.constraint(mech, jm.full_coordinates(mech, q_))))(q)
     assert float(jnp.abs(res).max()) < 1e-14
