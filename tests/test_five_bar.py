@@ -2,7 +2,7 @@
 for a vector q, and the closed loop with full 2 × 2 Λ and K against an independent numpy model
 (tests/reference/five_bar.py: its own terms, law and force loop).
 
-Cheap on purpose: one compilation of the closed loop (unfused; 0.3 s at dt = 2e-4 s), the rest small compiled functions.
+Cheap on purpose: one compilation of the closed loop (unfused; 0.3 s at dt = 5e-4 s), the rest small compiled functions.
 """
 
 import jax
@@ -85,7 +85,7 @@ LAMBDA = np.array([[6.0, 1.5], [-1.0, 5.0]])  # full, not symmetric
 K = np.array([[20.0, 4.0], [-3.0, 15.0]])
 EPS, ALPHA_BAR, ALPHA = 0.25, 1.0, 1.0  # ε: σ both inside and outside the layer on this run
 LAMBDA_D = np.array([5.0, -2.0])  # the pin force at P [N] (x, y), first leg on the second
-DT, T_FINAL, SAVE_EVERY, MOVE = 2e-4, 0.3, 100, 0.25
+DT, T_FINAL, SAVE_EVERY, MOVE = 5e-4, 0.3, 40, 0.25  # the layer mode scales as 1/ε: at ε = 0.05 RK4 needed dt ≤ 0.97 ms on this move (the step check), so 0.5 ms is safe at ε = 0.25
 PLANT = {"mP": 0.5 * 1.2, "mb1": five_bar.DEFAULTS["mb1"] * 0.8, "ma2": five_bar.DEFAULTS["ma2"] * 1.2}
 CONTROLLER = {"b2": 0.25 * 1.01}  # the controller's model: nominal masses, one distal length 1 % off
 QD0 = np.array([1.0, -1.0])  # moving at the start: σ starts outside the boundary layer
