@@ -107,7 +107,7 @@ def count_rhs(name: str, derivation: str = "lean") -> dict:
     return {**counts, "model_total": rhs_operations(mech, derivation, native=True)["per_sample"]["total"]}
 
 
-def table(names=("slider_crank", "quick_return", "toggle", "four_bar"), derivations=("array", "lean"),
+def table(names=("slider_crank", "quick_return", "toggle", "four_bar", "five_bar"), derivations=("array", "lean"),
           variants=(False, True)) -> list[dict]:
     """One row per mechanism, derivation and trigonometry variant: per-sample operations of a right-hand side."""
     import jaxmech as jm

@@ -347,23 +347,29 @@ def _cmd_models(args) -> int:
     from ..dynamics import multipliers
     from ..mechanisms import GEOMETRIES, mechanism
 
+    import jax
+
+    @jax.jit
+    def model(mech, q):  # compiled: op by op the five mechanisms' terms take tens of seconds
+        Q = kinematics.full_coordinates(mech, q)
+        return (Q, terms.mass_matrix(mech, Q), kinematics.velocity_map(mech, q), terms.reduced_inertia(mech, q),
+                terms.gravity_vector(mech, Q), multipliers(mech, q, jnp.zeros_like(q), jnp.zeros(mech.n)))
+
     np.set_printoptions(precision=6, suppress=False, linewidth=120)
     for name, geo in GEOMETRIES.items():
         mech = mechanism(name)
-        q = jnp.array(geo.q0)
-        Q = kinematics.full_coordinates(mech, q)
+        q = jnp.array(geo.q0, dtype=float)
+        Q, M, L, A, NG, lam = (np.asarray(x) for x in model(mech, q))
         print(f"== {name}: {geo.description}")
         print("   params: " + ", ".join(f"{k}={float(v):.6g}" for k, v in mech.params.items()))
         at = ", ".join(f"{c} = {v}" for c, v in zip(geo.coordinates[geo.n_dependent:], geo.q0))
         print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {at}")
-        print(f"   M(Q) =\n{np.asarray(terms.mass_matrix(mech, Q))}")
-        L, A = np.asarray(kinematics.velocity_map(mech, q)), np.asarray(terms.reduced_inertia(mech, q))
+        print(f"   M(Q) =\n{M}")
         if geo.dof == 1:
             print(f"   L = {L[:, 0]},  A = LᵀML = {float(A[0, 0]):.6g} kg·m²")
         else:
             print(f"   L =\n{L}\n   A = LᵀML [kg·m²] =\n{A}")
-        print(f"   N_G = {np.asarray(terms.gravity_vector(mech, Q))},  λ at rest (U = 0) = "
-              f"{np.asarray(multipliers(mech, q, jnp.zeros(geo.dof), jnp.zeros(mech.n)))} N")
+        print(f"   N_G = {NG},  λ at rest (U = 0) = {lam} N")
     return 0
 
 
