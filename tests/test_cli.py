@@ -76,7 +76,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(args, needle, tmp_path,
 def test_usage_errors_are_one_line_too(capsys):
     assert main(["simulate", "slider_crank", "--Lambda", "fast"]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and "invalid float value: 'fast'" in err[0] and "--help" in err[0]
+    assert len(err) == 1 and "'fast' is not a number or a matrix 'a,b;c,d'" in err[0] and "--help" in err[0]
 
 
 def test_failed_simulation_exits_1_and_keeps_data(tmp_path):
