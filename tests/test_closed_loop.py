@@ -48,15 +48,6 @@ def _gains(geometry):
     return GAINS if geometry.dof == 1 else MATRIX_GAINS
 
 
-# two degrees of freedom: three laws (the switching effect on one regressor, the regressor effect on one switching;
-# sat with matrix gains is checked against the independent model in tests/test_five_bar.py), to keep the cost down
-MULTI_DOF_LAWS = [("reference", "tanh"), ("reference", "sign"), ("desired", "tanh")]
-
-
-def _laws(geometry):
-    return LAWS if geometry.dof == 1 else MULTI_DOF_LAWS
-
-
 def _forms_cases(geometry):
     """Without sliders the "guide" formulation is the "paper" one and slider loads act on nothing: one form, no load cases."""
     if geometry.sliders:
@@ -166,28 +157,24 @@ def test_lean_closed_loop_equals_array_code(name, rng):
     ts, xs = _states(name, rng)
     sliders = bool(jm.GEOMETRIES[name].sliders)
     effect = {}
-    laws = _laws(jm.GEOMETRIES[name])
-    for results in _at_states(lambda t, x: _all_cases(name, plant_p, t, x, laws), ts, xs):
+    for results in _at_states(lambda t, x: _all_cases(name, plant_p, t, x), ts, xs):
         _assert_close({(*key, k): _relative(a, b) for key, ((qdd, obs), (qdd_a, obs_a)) in results.items()
                        for k, a, b in [("qdd", qdd, qdd_a)] + [(f, getattr(obs, f), getattr(obs_a, f)) for f in FIELDS]})
         # not vacuous (at some state): the loads act, each controller's model differs from the plant, the laws differ
         for form in _forms_cases(jm.GEOMETRIES[name])[0]:
-            law0 = laws[0]
-            base = results[(form, "none") + law0][0][1]
+            base = results[form, "none", "reference", "sat"][0][1]
             for case in ("masses", "controller") + (("force", "friction") if sliders else ()):
-                other = results[(form, case) + law0][0][1]
+                other = results[form, case, "reference", "sat"][0][1]
                 effect[form, case, "U"] = max(effect.get((form, case, "U"), 0.0), _relative(other.U, base.U))
                 if case != "force":  # a known load, compensated exactly, moves U and nothing else
                     effect[form, case, "lam"] = max(effect.get((form, case, "lam"), 0.0), _relative(other.lam, base.lam))
-            U = {law: results[(form, "none") + law][0][1].U for law in laws}
+            U = {law: results[(form, "none") + law][0][1].U for law in LAWS}
             for sw in ("sat", "tanh", "sign"):
-                if ("desired", sw) in U and ("reference", sw) in U:
-                    effect[form, sw, "regressor"] = max(effect.get((form, sw, "regressor"), 0.0),
-                                                        _relative(U["desired", sw], U["reference", sw]))
+                effect[form, sw, "regressor"] = max(effect.get((form, sw, "regressor"), 0.0),
+                                                    _relative(U["desired", sw], U["reference", sw]))
             for reg in ("reference", "desired"):  # inside the layer (the first state) sign is ±1, tanh and sat small
-                if (reg, "tanh") in U and (reg, "sign") in U:
-                    effect[form, reg, "switching"] = max(effect.get((form, reg, "switching"), 0.0),
-                                                         _relative(U[reg, "tanh"], U[reg, "sign"]))
+                effect[form, reg, "switching"] = max(effect.get((form, reg, "switching"), 0.0),
+                                                     _relative(U[reg, "tanh"], U[reg, "sign"]))
             if sliders:
                 friction = float(np.max(np.abs(results[form, "friction", "desired", "tanh"][0][1].friction)))
                 effect[form, "friction", "force"] = max(effect.get((form, "friction", "force"), 0.0), friction / 0.05)
