@@ -47,6 +47,9 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["simulate", "no_such_mechanism"], "unknown mechanism 'no_such_mechanism'"),
         (["simulate", "toggle", "--q0", "1.2", "--param", "r3=0.05"], "cannot assemble at theta1=1.2"),
         (["simulate", "four_bar", "--friction", "0.3"], "four_bar has no sliders"),
+        (["simulate", "five_bar", "--q0", "1.0"], "five_bar has 2 independent coordinate(s)"),
+        (["simulate", "five_bar", "--Lambda", "1,2;3"], "is not a square matrix 'a,b;c,d'"),
+        (["simulate", "five_bar", "--Lambda", "1,2;2,1"], "gain Lambda=[[1.0, 2.0], [2.0, 1.0]] has eigenvalues"),
         (["montecarlo", "slider_crank", "--n", "0"], "--n=0 must be >= 1"),
         (["montecarlo", "slider_crank", "--spread", "nosuchparam=0.2"], "unknown parameter 'nosuchparam'"),
         (["montecarlo", "slider_crank", "--spread", "m2=-0.5"], "spread m2=-0.5 must be a non-negative number"),
@@ -73,7 +76,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(args, needle, tmp_path,
 def test_usage_errors_are_one_line_too(capsys):
     assert main(["simulate", "slider_crank", "--Lambda", "fast"]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and "invalid float value: 'fast'" in err[0] and "--help" in err[0]
+    assert len(err) == 1 and "'fast' is not a number or a matrix 'a,b;c,d'" in err[0] and "--help" in err[0]
 
 
 def test_failed_simulation_exits_1_and_keeps_data(tmp_path):
@@ -91,9 +94,10 @@ def test_failed_simulation_exits_1_and_keeps_data(tmp_path):
 def test_models_prints_every_mechanism(capsys):
     assert main(["models"]) == 0
     text = capsys.readouterr().out
-    for name in ("slider_crank", "quick_return", "toggle", "four_bar"):
+    for name in ("slider_crank", "quick_return", "toggle", "four_bar", "five_bar"):
         assert f"== {name}" in text
     assert "5.788" in text  # slider-crank λ at rest (paper formulation)
+    assert "at theta1 = 2.26409" in text and "theta2 = 0.87750" in text  # the five-bar's two angles
 
 
 def test_help_explains_units():
