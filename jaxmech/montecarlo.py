@@ -12,8 +12,12 @@ Guarantees:
 * **Bounded memory.**  Samples run in chunks sized from ``memory_mb``; only metrics and a
   decimated copy of θ(t), τ(t), λ(t) (for the envelopes) are kept.
 * **Every device.**  Each chunk is split over a 1-D mesh of ``jax.devices()`` with
-  ``jax.shard_map`` (on a CPU host, start with ``jax_num_cpu_devices`` > 1; on several
-  hosts call ``jax.distributed.initialize()`` first — see the README).
+  ``jax.shard_map`` (on a CPU host, start with ``jax_num_cpu_devices`` > 1).
+* **Every process.**  Started under ``jax.distributed`` (:func:`jaxmech.distributed.initialize`;
+  ``docs/scaling.md``), every process draws each chunk's parameters (cheap, deterministic),
+  simulates the samples on its own devices, and gathers the chunk's results; only process 0
+  writes files, into a folder every process must see.  Processes whose study settings differ
+  (the configuration hash) are refused before any sample runs.
 * **Nothing lost.**  A sample that fails (cannot assemble, singular, non-finite) is
   reported with its parameters and reason; the others are unaffected.  Each finished
   chunk is written to ``out_dir/chunks/`` as it completes, and a rerun with the same
@@ -39,7 +43,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import convergence
+from . import convergence, distributed
 from . import metrics as _metrics
 from .control import Gains
 from .io import config_hash, ensure_writable_dir, write_json, write_npz
@@ -290,7 +294,6 @@ def monte_carlo(
         chunk_size = max(1, min(n, int(memory_mb * 2**20 // per_sample_bytes)))
     if not (isinstance(chunk_size, (int, np.integer)) and chunk_size > 0):
         raise ValueError(f"chunk_size={chunk_size} must be a positive integer")
-    padded_chunk = int(math.ceil(chunk_size / n_dev) * n_dev)
 
     config = {"mechanism": mech.name, "formulation": mech.formulation,
               "params": {k: float(v) for k, v in mech.params.items()}, "gains": jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), asdict(gains)),
@@ -298,10 +301,12 @@ def monte_carlo(
               "spread": asdict(spread), "seed": int(seed), "q0": q0.tolist(), "qd0": qd0.tolist(), "t_final": t_final,
               "dt": dt, "save_every": save_every, "integrator": integrator, "switching": switching,
               "regressor": regressor, "chunk_size": int(chunk_size)}
+    distributed.check_same(config_hash(config), "Monte-Carlo study")
     chunk_dir = None
     if out_dir is not None:
         chunk_dir = _prepare_resume(Path(out_dir), config)
         chunk_size = config["chunk_size"]
+    padded_chunk = int(math.ceil(chunk_size / n_dev) * n_dev)
 
     chunk_function = functools.partial(
         _chunk_function, mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
@@ -312,20 +317,19 @@ def monte_carlo(
     # shared by every sample: host values, replicated over the mesh (on every process alike)
     shared = jax.tree_util.tree_map(np.asarray, (gains, reference, q0, qd0))
     sharding = NamedSharding(mesh, P("batch"))
-    pieces = []
-    for c, lo in enumerate(range(0, n, chunk_size)):
+    starts = list(range(0, n, chunk_size))
+    done = _finished_chunks(chunk_dir, len(starts))
+    pieces = _load_finished(chunk_dir, done)
+    for c, lo in enumerate(starts):
         hi = min(n, lo + chunk_size)
-        path = chunk_dir / f"chunk_{c:05d}.npz" if chunk_dir is not None else None
-        if path is not None and path.exists():
-            pieces.append(_load_chunk(path))
-        else:
+        if c not in pieces:
             idx = np.arange(lo, hi)
             padded = np.concatenate([idx, np.full(padded_chunk - idx.size, idx[-1])]) if idx.size < padded_chunk else idx
             draws = draw_samples(mech, spread, seed, padded)
             args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
             if n_dev > 1:
-                args = _to_global(args, sharding)
-            mets, status, t_status, theta, tau, lam, q_start = _to_host(run_chunk(*shared, *args))
+                args = distributed.to_global(args, sharding)
+            mets, status, t_status, theta, tau, lam, q_start = distributed.to_host(run_chunk(*shared, *args))
             keep = slice(0, idx.size)
             piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
                      "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
@@ -333,11 +337,12 @@ def monte_carlo(
                      "theta": np.asarray(theta)[keep], "tau": np.asarray(tau)[keep], "lam": np.asarray(lam)[keep]}
             piece.update({f"param_{k}": np.asarray(v)[keep] for k, v in draws["params"].items()})
             piece.update({f"metric_{k}": np.asarray(v)[keep] for k, v in mets.items()})
-            if path is not None and jax.process_index() == 0:  # one writer on a multi-host run
-                write_npz(path, **piece)
-            pieces.append(piece)
+            if chunk_dir is not None and distributed.is_writer():  # one writer on a multi-process run
+                write_npz(chunk_dir / f"chunk_{c:05d}.npz", **piece)
+            pieces[c] = piece
         if progress is not None:
             progress(hi, n)
+    pieces = [pieces[c] for c in range(len(starts))]
     merged = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
     t_all = np.arange(n_saved) * save_every * dt
     result = MonteCarloResult(
@@ -369,34 +374,42 @@ def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, shardin
     draws = draw_samples(mech, spread, seed, padded)
     args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
     if n_dev > 1:
-        args = _to_global(args, sharding)
-    mets, status, *_ = _to_host(run_chunk(*shared, *args))
+        args = distributed.to_global(args, sharding)
+    mets, status, *_ = distributed.to_host(run_chunk(*shared, *args))
     fine = {name: np.asarray(v)[: ids.size] for name, v in mets.items()}
     coarse = {name: np.asarray(v)[rows] for name, v in result.metrics.items()}
     return convergence.compare(coarse, fine, dt, refined_dt, sample_dt, status=np.asarray(status)[: ids.size],
                                samples=ids.tolist())
 
 
-def _to_global(tree, sharding):
-    """Place a batch (identical in every process: the draws are deterministic) on the global mesh."""
-    if jax.process_count() == 1:
-        return jax.device_put(tree, sharding)
-    return jax.tree_util.tree_map(
-        lambda x: jax.make_array_from_callback(np.shape(x), sharding, lambda idx, x=np.asarray(x): x[idx]), tree)
-
-
-def _to_host(tree):
-    """Gather the results to every process (a no-op copy on one host)."""
-    if jax.process_count() == 1:
-        return jax.tree_util.tree_map(np.asarray, tree)
-    from jax.experimental import multihost_utils
-
-    return jax.tree_util.tree_map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
-
-
 def _prepare_resume(out: Path, config: dict) -> Path:
-    out = ensure_writable_dir(out)
+    """The chunk folder: process 0 creates or checks ``out`` and its manifest (a folder of another study is
+    refused, and a resumed study keeps its chunk size); every other process then checks that it sees the
+    same manifest.  Any process's error is raised in all of them."""
     chunks = out / "chunks"
+    error = None
+    if distributed.is_writer():
+        try:
+            _prepare_here(out, config)
+        except ValueError as exc:
+            error = str(exc)
+    distributed.agree(error)
+    if not distributed.is_writer():
+        error = distributed.visible_dir(chunks)
+        if error is None:
+            try:
+                old = json.loads((out / "manifest.json").read_text())
+                config["chunk_size"] = int(old["config"]["chunk_size"])
+                if old.get("hash") != config_hash(config):
+                    error = f"the manifest in {str(out)!r} is not this study's (another study, or a stale copy of the folder)"
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                error = f"cannot read {str(out / 'manifest.json')!r} that process 0 wrote ({exc})"
+    distributed.agree(error)
+    return chunks
+
+
+def _prepare_here(out: Path, config: dict) -> None:
+    out = ensure_writable_dir(out)
     manifest = out / "manifest.json"
     if manifest.exists():
         try:
@@ -410,10 +423,29 @@ def _prepare_resume(out: Path, config: dict) -> Path:
             raise ValueError(f"cannot resume from {str(out)!r}: it holds a different study (other mechanism, spread, "
                              "seed, gains or numerics); use another --out")
         config["chunk_size"] = int(old_cfg["chunk_size"])
-    elif jax.process_index() == 0:
+    else:
         write_json(manifest, {"hash": config_hash(config), "config": json.loads(json.dumps(config, default=str))})
-    chunks.mkdir(exist_ok=True)
-    return chunks
+    (out / "chunks").mkdir(exist_ok=True)
+
+
+def _finished_chunks(chunk_dir, count: int) -> np.ndarray:
+    """Which chunk files exist, as process 0 sees them (the same list in every process)."""
+    if chunk_dir is None:
+        return np.zeros(count, bool)
+    here = np.array([(chunk_dir / f"chunk_{c:05d}.npz").exists() for c in range(count)], np.int32)
+    return distributed.broadcast(here).astype(bool)
+
+
+def _load_finished(chunk_dir, done) -> dict:
+    pieces, error = {}, None
+    for c in np.flatnonzero(done):
+        try:
+            pieces[int(c)] = _load_chunk(chunk_dir / f"chunk_{int(c):05d}.npz")
+        except ValueError as exc:
+            error = str(exc)
+            break
+    distributed.agree(error)
+    return pieces
 
 
 def _load_chunk(path: Path) -> dict:
