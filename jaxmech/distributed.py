@@ -197,8 +197,8 @@ def is_writer() -> bool:
     return jax.process_index() == 0
 
 
-def agree(error: str | None) -> None:
-    """Raise ``ValueError`` in every process if any process passes an error (the lowest process's first).
+def agree(error: str | None, error_type: type = ValueError) -> None:
+    """Raise ``error_type`` in every process if any process passes an error (the lowest process's first).
 
     One process: raise ``error`` if there is one.  Several: an all-gather of the messages, so that a
     check that fails on one process stops all of them together.
@@ -207,7 +207,7 @@ def agree(error: str | None) -> None:
 
     if jax.process_count() == 1:
         if error:
-            raise ValueError(error)
+            raise error_type(error)
         return
     from jax.experimental import multihost_utils
 
@@ -219,7 +219,7 @@ def agree(error: str | None) -> None:
     for k, row in enumerate(everyone):
         if row[0]:
             message = bytes(row[1:1 + row[0]].astype(np.uint8)).decode(errors="replace")
-            raise ValueError(message if k == jax.process_index() else f"process {k}: {message}")
+            raise error_type(message if k == jax.process_index() else f"process {k}: {message}")
 
 
 def check_same(config_hash: str, what: str) -> None:
@@ -283,6 +283,24 @@ def to_host(tree):
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
 
     return jax.tree_util.tree_map(one, tree)
+
+
+def shared_dir(path):
+    """``Path(path)``: process 0 creates it (``ValueError`` where it cannot) and every other process checks that it
+    sees it; an error in any process is raised in all of them (:func:`agree`)."""
+    from pathlib import Path
+
+    from .io import ensure_writable_dir
+
+    error = None
+    if is_writer():
+        try:
+            ensure_writable_dir(path)
+        except ValueError as exc:
+            error = str(exc)
+    agree(error)
+    agree(None if is_writer() else visible_dir(path))
+    return Path(path)
 
 
 def visible_dir(path, what="output folder") -> str | None:

@@ -56,6 +56,16 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["tune", "slider_crank", "--tune", "Lamda"], "did you mean 'Lambda'?"),
         (["tune", "slider_crank", "--objective", "fastest"], "unknown objective 'fastest'"),
         (["tune", "slider_crank", "--robust", "--validation", "0"], "--validation=0 must be >= 1"),
+        # several processes (docs/scaling.md): checked before jax.distributed starts, nothing written
+        (["montecarlo", "slider_crank", "--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"],
+         "--process-id=2 must be < --num-processes=2"),
+        (["tune", "slider_crank", "--robust", "--coordinator", "127.0.0.1:1234", "--num-processes", "0",
+          "--process-id", "0"], "--num-processes=0 must be >= 1"),
+        (["montecarlo", "slider_crank", "--num-processes", "2", "--process-id", "1"], "missing --coordinator"),
+        (["montecarlo", "slider_crank", "--coordinator", "host-without-port", "--num-processes", "2", "--process-id", "1"],
+         "coordinator address 'host-without-port' must look like HOST:PORT"),
+        (["tune", "slider_crank", "--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "1",
+          "--connect-timeout", "0"], "--connect-timeout=0.0 must be > 0"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(args, needle, tmp_path, capsys):
@@ -68,6 +78,65 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(args, needle, tmp_path,
     assert len(lines) == 1 and lines[0].startswith("jaxmech: error:") and needle in lines[0], captured.err
     assert captured.out == ""
     assert not out.exists()
+
+
+def test_bad_distributed_environment_and_unreachable_coordinator(tmp_path, capsys, monkeypatch):
+    """The launcher's environment variables are checked like the flags; a process that cannot reach process 0
+    says so within --connect-timeout (no jax.distributed start, nothing written)."""
+    import socket
+    import time
+
+    out = tmp_path / "o"
+    monkeypatch.setenv("JAXMECH_NUM_PROCESSES", "two")
+    assert main(["montecarlo", "slider_crank", "--distributed", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "JAXMECH_NUM_PROCESSES='two' must be an integer" in err[0]
+    monkeypatch.delenv("JAXMECH_NUM_PROCESSES")
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setenv("JAXMECH_COORDINATOR", f"127.0.0.1:{port}")
+    monkeypatch.setenv("JAXMECH_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAXMECH_PROCESS_ID", "1")
+    start = time.monotonic()
+    rc = main(["montecarlo", "slider_crank", "--n", "2", "--connect-timeout", "1.5", "--out", str(out)])
+    took = time.monotonic() - start
+    err = capsys.readouterr().err.splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert err[0].startswith(f"jaxmech: error: cannot reach the coordinator 127.0.0.1:{port} within 1.5 s"), err
+    assert 1.5 <= took < 10 and not out.exists()
+
+
+def test_processes_with_other_settings_or_missing_peers_are_refused(tmp_path, capsys):
+    """Process 0 refuses a process started with other study settings (a hash of its arguments), and gives up on
+    peers that do not come within --connect-timeout: every process exits 2 with one line, before jax.distributed
+    starts or anything is written (the two processes are threads here: the start-up is sockets alone)."""
+    import socket
+    import threading
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    common = ["montecarlo", "slider_crank", "--n", "4", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+              "--connect-timeout", "20"]
+    rcs = {}
+    peer = threading.Thread(target=lambda: rcs.setdefault(1, main([*common, "--process-id", "1", "--seed", "1",
+                                                                    "--out", str(tmp_path / "b")])))
+    peer.start()
+    try:
+        rcs[0] = main([*common, "--process-id", "0", "--seed", "0", "--out", str(tmp_path / "a")])
+    finally:
+        peer.join(60)
+    err = capsys.readouterr().err.splitlines()
+    assert rcs == {0: 2, 1: 2} and len(err) == 2, err
+    assert all(line.startswith("jaxmech: error: process 1 was started with other settings than process 0") for line in err)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+    rc = main([*common[:-1], "1", "--process-id", "0", "--out", str(tmp_path / "a")])
+    err = capsys.readouterr().err.splitlines()
+    assert rc == 2 and err == [f"jaxmech: error: only 1 of 2 processes reached the coordinator 127.0.0.1:{port} within "
+                               "1 s (start every process, with the same --coordinator)"]
+    assert not (tmp_path / "a").exists()
 
 
 def test_usage_errors_are_one_line_too(capsys):

@@ -24,7 +24,15 @@ is returned with ``step_check["converged"] = False``).
 
 Checkpoints (``checkpoint.json``: iterate, optimiser state, history, configuration) are
 written atomically every ``checkpoint_every`` steps and on Ctrl-C; ``resume=True``
-continues bit-for-bit.  A non-finite loss or gradient stops the run with
+continues bit-for-bit.
+
+Several devices, several processes: the training batch is one global array over a 1-D mesh of
+``jax.devices()`` (padded to a multiple of the device count with copies of the last plant, which
+the loss leaves out), so each device runs its share of the plants and the batch loss and its
+gradient are one ``jit`` whose sum over plants is XLA's all-reduce.  Under ``jax.distributed``
+(:func:`jaxmech.distributed.initialize`) every process runs the same optimiser on the same
+(replicated) iterate; only process 0 writes the checkpoint, and processes started for another run
+(the configuration hash) are refused before the first step.  A non-finite loss or gradient stops the run with
 :class:`TuningError`, leaving the last good checkpoint in place.
 """
 
@@ -44,8 +52,8 @@ import numpy as np
 import optax
 
 import jaxmech as jm
-from jaxmech import convergence
-from jaxmech.io import config_hash, ensure_writable_dir, write_json
+from jaxmech import convergence, distributed
+from jaxmech.io import config_hash, write_json
 from jaxmech.model import unknown_name
 
 from . import params as gainparams
@@ -90,7 +98,7 @@ def training_plants(mech, spread, n, seed) -> dict:
 
 def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
               risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False, switching="sat",
-              surrogate: Surrogate | None = None, move_time=None, with_status=False, floor_dt=None):
+              surrogate: Surrogate | None = None, move_time=None, with_status=False, floor_dt=None, plants=None):
     """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable.
 
     ``z`` holds ``names`` in the unconstrained space of :mod:`tuning.params`; the other gains
@@ -100,11 +108,13 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
 
     ``switching`` is the user's law; ``surrogate`` (:class:`tuning.surrogate.Surrogate`, default
     ``Surrogate()``: the law unchanged) what the law is during tuning.  Both returned functions
-    take an optional second argument ``widen``, the continuation factor on ``ε`` (``None``: 1).
+    take an optional second argument ``widen``, the continuation factor on ``ε`` (``None``: 1), and a third,
+    ``batch``: plants in place of ``draws`` (the same structure and size; a jitted caller passes its global batch).
     ``with_status=True``: each returns ``(value, status)``, ``status`` the per-plant
     :class:`jaxmech.Status` codes of the runs (the largest over smoothing samples).  ``floor_dt``
     (default ``dt``): the step the surrogate's ``ε`` floor is computed for, so that a run at a finer
-    ``dt`` can check the same law.
+    ``dt`` can check the same law.  ``plants`` (default: all): only the first ``plants`` of ``draws``
+    count (the rest pad a sharded batch to a multiple of the device count).
     """
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
     save_every = jm.save_stride(t_final, dt, save_dt)
@@ -119,22 +129,25 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
                            save_every=save_every, loads=loads, switching=law, checkpoint=checkpoint)
         return objective(traj), traj.status
 
-    def unsmoothed(z, widen):
+    def unsmoothed(z, widen, batch):
         ref = gainparams.to_reference(z, names, bounds, reference, q0, move_time)
         g = gainparams.to_gains(z, names, bounds, base, domain, sur.floor(mech, ref, dt if floor_dt is None else floor_dt))
         g = g if widen is None else widened(g, widen)
-        return jax.vmap(lambda p, mu: one(g, ref, p, mu))(draws["params"], draws["mu"])
+        return jax.vmap(lambda p, mu: one(g, ref, p, mu))(batch["params"], batch["mu"])
 
-    def per_sample(z, widen=None):
+    def per_sample(z, widen=None, batch=None):
+        batch = draws if batch is None else batch
         if shifts is None:
-            v, status = unsmoothed(z, widen)
+            v, status = unsmoothed(z, widen, batch)
         else:
-            v, status = jax.vmap(lambda d: unsmoothed(z + d, widen))(shifts)
+            v, status = jax.vmap(lambda d: unsmoothed(z + d, widen, batch))(shifts)
             v, status = jnp.mean(v, axis=0), jnp.max(status, axis=0)
+        if plants is not None:
+            v, status = v[:plants], status[:plants]
         return (v, status) if with_status else v
 
-    def loss(z, widen=None):
-        v, status = per_sample(z, widen) if with_status else (per_sample(z, widen), None)
+    def loss(z, widen=None, batch=None):
+        v, status = per_sample(z, widen, batch) if with_status else (per_sample(z, widen, batch), None)
         value = jnp.sum(risk_weights(v, risk, cvar_alpha) * v)
         return (value, status) if with_status else value
 
@@ -276,24 +289,29 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     init = init or jm.Gains()
     surrogate = DEFAULT_SURROGATE if surrogate is None else surrogate
     draws = training_plants(mech, spread, batch if spread is not None else 1, seed)
+    n_plants = int(draws["mu"].shape[0])
+    draws, replicated = _place(draws)
     friction = spread is not None and spread.friction is not None
     loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt,
                                  risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"),
-                                 switching=switching, surrogate=surrogate, move_time=move_time, with_status=True)
+                                 switching=switching, surrogate=surrogate, move_time=move_time, with_status=True,
+                                 plants=n_plants)
+    # the jitted functions take the batch as an argument (a global array is no constant to close over)
     if sample_clip is None and mode == "forward":
-        value_and_grad = jax.jit(lambda z, w: (lambda g, aux: (aux[0], g, 0, _not_ok(aux[1])))(
-            *jax.jacfwd(_and_value(loss), has_aux=True)(z, w)))
+        value_and_grad = jax.jit(lambda z, w, d: (lambda g, aux: (aux[0], g, 0, _not_ok(aux[1])))(
+            *jax.jacfwd(_and_value(functools.partial(loss, batch=d)), has_aux=True)(z, w)))
     elif sample_clip is None:
-        value_and_grad = jax.jit(lambda z, w: (lambda aux, g: (aux[0], g, 0, _not_ok(aux[1])))(
-            *jax.value_and_grad(loss, has_aux=True)(z, w)))
+        value_and_grad = jax.jit(lambda z, w, d: (lambda aux, g: (aux[0], g, 0, _not_ok(aux[1])))(
+            *jax.value_and_grad(functools.partial(loss, batch=d), has_aux=True)(z, w)))
     else:
-        value_and_grad = jax.jit(_clipped_value_and_grad(per_sample, risk, cvar_alpha, sample_clip))
+        value_and_grad = jax.jit(lambda z, w, d: _clipped_value_and_grad(functools.partial(per_sample, batch=d), risk,
+                                                                         cvar_alpha, sample_clip)(z, w))
     opt = optimizer or default_optimizer()
     if isinstance(opt, optax.GradientTransformationExtraArgs):  # line searches (optax.lbfgs) call the loss themselves
-        value_fn = lambda z_: loss(z_)[0]  # noqa: E731
-        update = jax.jit(lambda g, state, z, val: opt.update(g, state, z, value=val, grad=g, value_fn=value_fn))
+        update = jax.jit(lambda g, state, z, val, d: opt.update(g, state, z, value=val, grad=g,
+                                                                value_fn=lambda z_: loss(z_, None, d)[0]))
     else:
-        update = jax.jit(lambda g, state, z, val: opt.update(g, state, z))
+        update = jax.jit(lambda g, state, z, val, d: opt.update(g, state, z))
     z = gainparams.from_gains(init, names, bounds, move_time)
     state = opt.init(z)
     if surrogate.widen_steps and optax.tree_utils.tree_get(state, "num_linesearch_steps", default=None) is not None:
@@ -307,15 +325,24 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
               "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt, "move_time": move_time,
               "sample_clip": sample_clip, "switching": switching, "surrogate": asdict(surrogate)}
     config = json.loads(json.dumps(config, default=str))
+    distributed.check_same(config_hash(config), "tuning run")
     history, start = [], 0
     ck_path = None
     if out_dir is not None:
-        ck_path = ensure_writable_dir(out_dir) / "checkpoint.json"
-        if resume and ck_path.exists():
-            z, state, start, history = _load(ck_path, config, state)
-        elif resume:
-            raise TuningError(f"cannot resume: {ck_path} does not exist")
-    batch_size = draws["mu"].shape[0] * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
+        ck_path = distributed.shared_dir(out_dir) / "checkpoint.json"
+        error = None
+        try:
+            if resume and ck_path.exists():
+                z, state, start, history = _load(ck_path, config, state)
+            elif resume:
+                raise TuningError(f"cannot resume: {ck_path} does not exist")
+        except TuningError as exc:
+            error = str(exc)
+        distributed.agree(error, TuningError)
+        distributed.check_same(config_hash({"step": start, "z": np.asarray(z).tolist()}), "checkpoint")
+    if replicated is not None:  # the iterate and the optimiser's state: the same on every device
+        z, state = distributed.to_global(jax.tree_util.tree_map(np.asarray, (z, state)), replicated)
+    batch_size = n_plants * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
     # forward mode: a primal and n tangents; reverse mode counted as 3 rollouts (its measured cost is
     # higher: benchmarks/run.py's gradient rows)
     rollouts_per_step = batch_size * ((gainparams.total_size(names) + 1) if mode == "forward" else 3)
@@ -324,14 +351,14 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     try:
         while step < steps:
             widen = surrogate.widening(step)
-            val, g, dropped, not_ok = value_and_grad(z, None if widen == 1.0 else jnp.asarray(widen))
+            val, g, dropped, not_ok = value_and_grad(z, None if widen == 1.0 else jnp.asarray(widen), draws)
             val, gnorm, dropped, not_ok = float(val), float(jnp.linalg.norm(g)), int(dropped), int(not_ok)
             if not (math.isfinite(val) and math.isfinite(gnorm)):
                 cause = "loss" if not math.isfinite(val) else "gradient"
                 raise TuningError(f"non-finite {cause} at step {step}; the last good checkpoint is kept"
                                   + (f" in {ck_path}" if ck_path else ""))
             tuned = gainparams.values(z, names, bounds)
-            updates, new_state = update(g, state, z, val)
+            updates, new_state = update(g, state, z, val, draws)
             new_z = optax.apply_updates(z, updates)
             rollouts = (history[-1]["rollouts"] if history else 0) + rollouts_per_step \
                 + batch_size * _line_search_evaluations(new_state)
@@ -358,16 +385,16 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             if progress is not None:
                 rate = (history[-1]["rollouts"] - rollouts0) / (time.perf_counter() - t0)
                 progress({**history[-1], "steps": steps, "rollouts_per_s": rate})
-            if ck_path is not None and (step % checkpoint_every == 0 or step == steps):
+            if ck_path is not None and (step % checkpoint_every == 0 or step == steps) and distributed.is_writer():
                 _save(ck_path, z, state, step, history, config)
     except KeyboardInterrupt:
-        if ck_path is not None and len(history) == step:
+        if ck_path is not None and len(history) == step and distributed.is_writer():
             _save(ck_path, z, state, step, history, config)
         raise
     check_loss = functools.partial(make_loss, mech, objective, reference, names, bounds, init, draws, t_final=t_final,
                                    risk=risk, cvar_alpha=cvar_alpha, friction=friction, switching=switching,
-                                   surrogate=surrogate, move_time=move_time, with_status=True)
-    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt)
+                                   surrogate=surrogate, move_time=move_time, with_status=True, plants=n_plants)
+    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated)
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
     best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
     rho = surrogate.floor(mech, best_ref, dt)
@@ -376,28 +403,35 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                       np.asarray(best_z), best_step, mode, best_ref, rho, step_check)
 
 
-def _checked_best(history, z_last, make_checked_loss, dt):
+def _checked_best(history, z_last, make_checked_loss, dt, draws, replicated=None):
     """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose loss at
     ``dt / 4`` agrees with its loss at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
     :data:`STEP_CHECK_CANDIDATES` best; the best of them, marked not converged, when none does.
 
     Candidates are the iterates at the final ``ε`` (no continuation factor; their loss at ``dt`` is in
     the history); without history, the initial one.  One compilation: the loss at ``dt / 4``.
+    ``make_checked_loss(dt=…)`` builds the loss, jitted with ``draws`` as its argument; ``replicated``: where an
+    iterate goes (several devices).
     """
     final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
     ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
     refined_dt = dt / convergence.REFINE
-    at_refined = jax.jit(make_checked_loss(dt=refined_dt, floor_dt=dt)[0])  # the same law, a quarter of the step
+    # the same law, a quarter of the step
+    refined_loss = make_checked_loss(dt=refined_dt, floor_dt=dt)[0]
+    at_refined_jit = jax.jit(lambda z, d: refined_loss(z, None, d))
+    place = (lambda z: z) if replicated is None else (lambda z: distributed.to_global(np.asarray(z), replicated))  # noqa: E731
+    at_refined = lambda z: at_refined_jit(place(z), draws)  # noqa: E731
     if ranked:
         candidates = [(h["step"], jnp.asarray(h["z"]), h["loss"], h.get("not_ok", 0)) for h in ranked]
     else:
-        value, status = jax.jit(make_checked_loss(dt=dt)[0])(z_last)
-        candidates = [(None, z_last, float(value), int(np.sum(np.asarray(status) != jm.Status.OK)))]
+        coarse_loss = make_checked_loss(dt=dt)[0]
+        value, status = jax.jit(lambda z, d: coarse_loss(z, None, d))(place(z_last), draws)
+        candidates = [(None, z_last, float(value), int(np.sum(distributed.to_host(status) != jm.Status.OK)))]
     rejected = []
     for step, z, coarse, not_ok in candidates:
         fine, status = at_refined(z)
         fine = float(fine)
-        not_ok_fine = int(np.sum(np.asarray(status) != jm.Status.OK))
+        not_ok_fine = int(np.sum(distributed.to_host(status) != jm.Status.OK))
         record = {"step": step, "dt": dt, "refined_dt": refined_dt, "loss_at_dt": coarse, "loss_at_refined_dt": fine,
                   "not_ok": not_ok + not_ok_fine}
         if abs(coarse - fine) <= convergence.RTOL * max(abs(fine), STEP_CHECK_LOSS_FLOOR) and record["not_ok"] == 0:
@@ -405,6 +439,23 @@ def _checked_best(history, z_last, make_checked_loss, dt):
         rejected.append(record)
     step, z = candidates[0][:2]
     return step, z, {**rejected[0], "converged": False, "rejected": rejected[1:]}
+
+
+def _place(draws):
+    """``(draws, replicated)``: on one device as they are (``replicated`` None); on several, padded to a multiple
+    of the device count with copies of the last plant and sharded over a mesh of every device (of every
+    process), with the sharding an iterate takes (the same on every device)."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return draws, None
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.array(devices), ("batch",))
+    n = int(draws["mu"].shape[0])
+    rows = np.minimum(np.arange(-(-n // len(devices)) * len(devices)), n - 1)
+    padded = jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], draws)
+    return distributed.to_global(padded, NamedSharding(mesh, P("batch"))), NamedSharding(mesh, P())
 
 
 def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.GradientTransformation:

@@ -10,6 +10,9 @@ computed and exits 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import hashlib
+import json
 import math
 import os
 import sys
@@ -72,6 +75,30 @@ def _param_pair(text: str):
 
 def _add_mechanism(parser, names):
     parser.add_argument("mechanism", metavar="MECH", help=f"one of: {', '.join(names)}")
+
+
+DISTRIBUTED_ENV = {"coordinator": "JAXMECH_COORDINATOR", "num_processes": "JAXMECH_NUM_PROCESSES",
+                   "process_id": "JAXMECH_PROCESS_ID"}
+"""Environment variables a launcher may set in place of --coordinator, --num-processes, --process-id."""
+DISTRIBUTED_FLAGS = {"coordinator": "--coordinator", "num_processes": "--num-processes", "process_id": "--process-id"}
+
+
+def _add_distributed(parser):
+    """Flags of a run over several processes (hosts) with jax.distributed (docs/scaling.md)."""
+    group = parser.add_argument_group(
+        "several processes (jax.distributed; docs/scaling.md)",
+        "Start the same command once per process; each runs its share of the plants on its devices, process 0 "
+        "writes every file (OUT must be a folder all processes see). In place of the three flags: the environment "
+        f"variables {', '.join(DISTRIBUTED_ENV.values())}, or --distributed for JAX's detection (SLURM, Open MPI, ...).")
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="address of process 0, which listens on PORT (the same in every process)")
+    group.add_argument("--num-processes", type=int, default=None, metavar="N", help="number of processes")
+    group.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id, 0 … N-1")
+    group.add_argument("--distributed", action="store_true",
+                       help="take what the three flags do not give from the scheduler's environment "
+                            "(jax.distributed.initialize's cluster detection: SLURM's srun, Open MPI's mpirun, ...)")
+    group.add_argument("--connect-timeout", type=float, default=300.0, metavar="S",
+                       help="seconds to wait for every process to reach the coordinator (default 300)")
 
 
 def _add_gains(parser, names=("Lambda", "K", "eps", "alpha_bar", "alpha")):
@@ -188,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--devices", type=int, default=None,
                     help="host CPU devices to shard over (default: one per core); ignored on GPU/TPU")
     mc.add_argument("--out", default=None, help="output folder (default ./out/montecarlo-MECH)")
+    _add_distributed(mc)
 
     an = sub.add_parser("animate", help="GIF of the linkage moving under the controller",
                         description="Simulate MECH under the SMC (paper gains by default) and write a GIF drawn from "
@@ -245,7 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--compare-budget", type=int, default=None, metavar="ROLLOUTS",
                     help="rollouts for each gradient-free method with --compare (default: as many as the gradient run "
                          "used; e.g. 5x that to test whether the gradient gets there with 5x fewer)")
+    tu.add_argument("--devices", type=int, default=None,
+                    help="host CPU devices to shard the training batch over (default 1); ignored on GPU/TPU")
     tu.add_argument("--out", default=None, help="output folder (default ./out/tune-MECH)")
+    _add_distributed(tu)
 
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
                    description="Print, for each mechanism, its parameters, Q, M, A = LᵀML, L, N_G and λ at rest at the "
@@ -296,6 +327,82 @@ def _output(path):
     from ..io import ensure_writable_dir
 
     return ensure_writable_dir(path)
+
+
+def _shared_output(path):
+    """The output folder of a command that may run over several processes: process 0 creates it, the others
+    check that they see it (one error in all of them)."""
+    from .. import distributed
+
+    return distributed.shared_dir(path)
+
+
+def _distributed_settings(args):
+    """``(coordinator, num_processes, process_id, auto)`` from the flags (first) and the environment, checked;
+    ``None`` for a run in one process.  Nothing is started here."""
+    if not hasattr(args, "coordinator"):
+        return None
+    from ..distributed import parse_address
+
+    values, names = {}, {}
+    for key, env in DISTRIBUTED_ENV.items():
+        value, names[key] = getattr(args, key), DISTRIBUTED_FLAGS[key]
+        if value is None and os.environ.get(env, "").strip():
+            value, names[key] = os.environ[env].strip(), env
+            if key != "coordinator":
+                try:
+                    value = int(value)
+                except ValueError:
+                    raise ValueError(f"{env}={value!r} must be an integer") from None
+        values[key] = value
+    given = [k for k, v in values.items() if v is not None]
+    if not given and not args.distributed:
+        return None
+    if not args.distributed and len(given) < 3:
+        missing = ", ".join(DISTRIBUTED_FLAGS[k] for k in values if values[k] is None)
+        raise ValueError(f"--coordinator, --num-processes and --process-id go together (or add --distributed to take "
+                         f"the rest from the scheduler's environment): missing {missing}")
+    n, i = values["num_processes"], values["process_id"]
+    if n is not None and n < 1:
+        raise ValueError(f"{names['num_processes']}={n} must be >= 1")
+    if i is not None and i < 0:
+        raise ValueError(f"{names['process_id']}={i} must be >= 0")
+    if n is not None and i is not None and i >= n:
+        raise ValueError(f"{names['process_id']}={i} must be < {names['num_processes']}={n} (process ids are 0 … {n - 1})")
+    if values["coordinator"] is not None:
+        parse_address(values["coordinator"])
+    if not (math.isfinite(args.connect_timeout) and args.connect_timeout > 0):
+        raise ValueError(f"--connect-timeout={args.connect_timeout} must be > 0")
+    return values["coordinator"], n, i, bool(args.distributed)
+
+
+def _settings_hash(args) -> str:
+    """A hash of the command's settings, without what may differ between its processes (id, devices)."""
+    skip = {"process_id", "devices", "connect_timeout", "coordinator", "distributed", "num_processes"}
+    kept = {k: v for k, v in sorted(vars(args).items()) if k not in skip}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _start_distributed(args, settings) -> None:
+    """Start jax.distributed for ``settings`` (:func:`_distributed_settings`); ``ValueError`` on a bad start."""
+    from .. import distributed
+
+    coordinator, n, i, auto = settings
+    if not auto:
+        distributed.initialize(coordinator, n, i, config_hash=_settings_hash(args), timeout=args.connect_timeout)
+        return
+    import jax
+
+    try:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    except (AttributeError, KeyError, ValueError):  # pragma: no cover - versions without the option
+        pass
+    try:
+        jax.distributed.initialize(coordinator, n, i, initialization_timeout=max(1, math.ceil(args.connect_timeout)))
+    except (ValueError, RuntimeError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"--distributed: jax.distributed.initialize could not start from this environment ({first})") from None
+    distributed.check_same(_settings_hash(args), "command line")
 
 
 # ---------------------------------------------------------------------------------------
@@ -452,20 +559,24 @@ def _cmd_montecarlo(args) -> int:
     gains = _gains(args)
     check_gains(gains, mech)
     dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, gains=gains)
-    out = _output(args.out or Path("out") / f"montecarlo-{mech.name}")
+    out = _shared_output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
-    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s), dt = {dt:g} s ...", file=sys.stderr)
+    processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s){processes}, dt = {dt:g} s ...",
+          file=sys.stderr)
     result = monte_carlo(mech, gains, setpoint(geo.q_target, args.lambda_d), spread, args.n, args.seed,
                          t_final=args.t_final, dt=dt, chunk_size=args.chunk, memory_mb=args.memory_mb, out_dir=out,
                          progress=ProgressBar("samples"), step_check=args.step_check)
+    s = result.summary
+    if jax.process_index() != 0:  # process 0 writes every file
+        return 0 if s["ok"] else 1
     write_npz(out / "samples.npz", index=result.index, mu=result.mu, q0=result.q0, slider_force=result.slider_force,
               status=result.status, t_status=result.t_status, rejected=result.rejected, t_envelope=result.t_envelope,
               theta=result.theta, tau=result.tau, lam=result.lam,
               **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
     write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100], "dt": dt,
-                                      "devices": len(jax.devices())})
+                                      "devices": len(jax.devices()), "processes": jax.process_count()})
     montecarlo_figures(out, result, geo.q_target[0], mech.name)
-    s = result.summary
     st = s["metrics"]["settling_time_2pct_final"]
     pt = s["metrics"]["peak_torque"]
     print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {st['p50']} s, "
@@ -540,7 +651,10 @@ def _cmd_tune(args) -> int:
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
     objective = Objective.preset(args.objective, torque_limit=limit)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
-    out = _output(args.out or Path("out") / f"tune-{mech.name}")
+    out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
+    import jax
+
+    writer = jax.process_index() == 0  # with several processes, process 0 writes every file
 
     result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optimizer, spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
@@ -549,16 +663,17 @@ def _cmd_tune(args) -> int:
     gains = g.as_dict()
     # the reported figures at a step where they are converged (the tuned layer may need a finer one than training)
     after, after_check = converged_simulation(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every)
-    write_json(out / "gains.json", gains)
     written = [out / "gains.json"]
-    if result.reference.kind != ref.kind:  # the tuned gains go with a shaped reference (move_time, move_knots[n])
+    if writer:
+        write_json(out / "gains.json", gains)
+    if result.reference.kind != ref.kind and writer:  # the tuned gains go with a shaped reference (move_time, move_knots[n])
         r = result.reference
         write_json(out / "reference.json", {"kind": r.kind, "q_start": np.asarray(r.q_start).tolist(),
                                             "q_end": np.asarray(r.q_end).tolist(), "duration": float(r.duration),
                                             "lambda_d": np.asarray(r.lambda_d).tolist(),
                                             **({"points": np.asarray(r.points).tolist()} if r.kind == "spline" else {})})
         written.append(out / "reference.json")
-    comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare else None
+    comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare and writer else None
     written += [out / "history.json", out / "tuned.png", out / "loss.png"]
     heldout = None
     if spread is not None:
@@ -566,8 +681,11 @@ def _cmd_tune(args) -> int:
         runs = validate.held_out(mech, {"paper gains": paper.GAINS, "tuned": (g, result.reference)}, spread, ref,
                                  n=args.validation, seed=1, t_final=args.t_final, dt=min(before_check.dt, after_check.dt))
         heldout = validate.compare(runs)
-        heldout_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
+        if writer:
+            heldout_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
         written.append(out / "heldout_envelope.png")
+    if not writer:
+        return 0
     write_json(out / "history.json", {"history": result.history, "objective": objective.weights, "torque_limit": limit,
                                       "names": list(names), "before": metrics.summary(before),
                                       "after": metrics.summary(after), "comparison": comparison, "held_out": heldout,
@@ -650,6 +768,21 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _quiet_unless_writer(command):
+    """Processes other than 0 of a run over several processes print nothing (their errors are printed after)."""
+    if command not in ("montecarlo", "tune"):
+        yield
+        return
+    import jax
+
+    if jax.process_index() == 0:
+        yield
+        return
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null), contextlib.redirect_stderr(null):
+        yield
+
+
 COMMANDS = {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
             "animate": _cmd_animate, "tune": _cmd_tune, "models": _cmd_models}
 
@@ -662,10 +795,18 @@ def main(argv=None) -> int:
     if getattr(args, "devices", None) is not None and args.devices < 1:
         print(f"jaxmech: error: --devices={args.devices} must be >= 1", file=sys.stderr)
         return 2
+    try:
+        settings = _distributed_settings(args)
+    except ValueError as exc:
+        print(f"jaxmech: error: {exc}", file=sys.stderr)
+        return 2
     _setup_jax(devices=getattr(args, "devices", None) or (os.cpu_count() if args.command in ("montecarlo", "reproduce") else None))
     warnings.showwarning = _warning_line
     try:
-        return COMMANDS[args.command](args)
+        if settings is not None:
+            _start_distributed(args, settings)
+        with _quiet_unless_writer(args.command):
+            return COMMANDS[args.command](args)
     except ValueError as exc:
         print(f"jaxmech: error: {exc}", file=sys.stderr)
         return 2
