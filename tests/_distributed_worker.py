@@ -4,7 +4,8 @@
 
 ``tune``: three robust Adam steps (:func:`tuning.tune`, library call) on a small training batch; process 0 writes
 DIR/tune.json (every step's loss, gradient norm and gains, and the returned gains).
-``mc``: ``jaxmech montecarlo`` (the CLI's ``main``) on a small study into DIR/mc (process 0 writes).
+``mc``: ``jaxmech montecarlo`` (the CLI's ``main``, given the distributed flags: the CLI starts jax.distributed)
+on a small study into DIR/mc (process 0 writes).
 """
 
 import argparse
@@ -14,11 +15,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's jaxmech and tuning
 
-STUDY = ["slider_crank", "--n", "16", "--spread", "m2=0.2,mB=0.2", "--friction", "0:0.5", "--q0-spread", "0.01",
-         "--seed", "5", "--t-final", "0.3", "--dt", "1e-3", "--chunk", "2", "--step-check", "0"]
-"""The Monte-Carlo study (8 chunks of 2 samples: a run can be killed between chunks)."""
+STUDY = ["slider_crank", "--n", "16", "--spread", "m2=0.2,mB=0.2", "--q0-spread", "0.01",
+         "--seed", "5", "--t-final", "0.3", "--dt", "1e-3", "--chunk", "1", "--step-check", "0"]
+"""The Monte-Carlo study (16 chunks of 1 sample: a run can be killed between chunks; no friction, which
+doubles the compilation)."""
 
-TUNE = {"steps": 3, "batch": 3, "t_final": 0.3, "dt": 1e-3, "names": ("Lambda", "K")}
+TUNE = {"steps": 3, "batch": 3, "t_final": 0.3, "dt": 1e-3, "names": ("Lambda",)}
 """The robust tuning run (3 plants, masses ±20 %: padded to 4 on 2 and on 4 devices; no friction, which
 doubles the compilation)."""
 
@@ -40,21 +42,24 @@ def main(argv=None):
 
     from jaxmech import distributed
 
-    if a.num_processes > 1:
-        distributed.initialize(a.coordinator, a.num_processes, a.process_id, config_hash=a.tasks, timeout=120)
-    assert len(jax.devices()) == a.devices * a.num_processes and jax.process_count() == a.num_processes
+    flags = ["--coordinator", a.coordinator, "--num-processes", str(a.num_processes), "--process-id", str(a.process_id),
+             "--connect-timeout", "120"] if a.num_processes > 1 else []
     out = Path(a.out)
     for task in a.tasks.split(","):
         if task == "tune":
+            if flags:
+                distributed.initialize(a.coordinator, a.num_processes, a.process_id, config_hash=a.tasks, timeout=120)
             tune(out)
         elif task == "mc":
             from jaxmech.apps.cli import main as cli
 
-            rc = cli(["montecarlo", *STUDY, "--devices", str(a.devices), "--out", str(out / "mc")])
+            rc = cli(["montecarlo", *STUDY, "--devices", str(a.devices), "--out", str(out / "mc"), *flags])
             if rc:
                 return rc
         else:
             raise SystemExit(f"unknown task {task!r}")
+        flags = []  # jax.distributed runs from here on
+        assert len(jax.devices()) == a.devices * a.num_processes and jax.process_count() == a.num_processes
     return 0
 
 
