@@ -8,7 +8,8 @@ with :func:`jaxmech.distributed.initialize` on 127.0.0.1 (gloo collectives betwe
 launch times, in process 0:
 
 * ``start_s``: from the interpreter's start to the runtime being up (imports, the rendezvous, jax.distributed);
-* ``first_s``: the first study of one chunk (tracing and compiling the chunk runner);
+* ``first_s``: the first study of one chunk (tracing and compiling the chunk runner; no persistent compilation
+  cache, which JAX does not fill for a computation over several processes);
 * ``run_s``: the whole study, ``--n`` samples in chunks of ``--n / 4`` (compiled; draws, the sharded runs, the
   gathers of every chunk's results to every process);
 
@@ -67,6 +68,16 @@ def worker(a) -> None:
               flush=True)
 
 
+def _difference(a, b) -> float:
+    """The largest ``|a - b|`` where both are finite; inf where one is NaN and the other not."""
+    import numpy as np
+
+    if (np.isnan(a) != np.isnan(b)).any():
+        return float("inf")
+    both = ~np.isnan(a)
+    return float(np.max(np.abs(a[both] - b[both]), initial=0.0))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -81,7 +92,9 @@ def launch(processes: int, devices: int, a, samples: Path) -> dict:
         commands.append([sys.executable, __file__, "--worker", "--devices", str(devices), "--n", str(a.n),
                          "--t-final", str(a.t_final), "--samples", str(samples), *(flags if processes > 1 else [])])
     t = time.perf_counter()
-    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT) for c in commands]
+    env = {**os.environ, "JAXMECH_CACHE_DIR": ""}  # no persistent compilation cache: both layouts compile cold
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+             for c in commands]
     try:
         outs = [p.communicate(timeout=900) for p in procs]
     finally:
@@ -123,7 +136,7 @@ def main() -> None:
             print(f"repeat {r + 1}/{a.repeats} {label}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k != "ok"),
                   file=sys.stderr, flush=True)
     with np.load(scratch / "1x2.npz") as one, np.load(scratch / "2x1.npz") as two:
-        diff = max(float(np.nanmax(np.abs(one[k] - two[k]), initial=0.0)) for k in one.files)
+        diff = max(_difference(one[k], two[k]) for k in one.files)
     shutil.rmtree(scratch)
     med = {label: {k: statistics.median(row[k] for row in rows) for k in ("start_s", "first_s", "run_s", "wall_s")}
            for label, rows in runs.items()}

@@ -92,6 +92,13 @@ def test_bad_distributed_environment_and_unreachable_coordinator(tmp_path, capsy
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and "JAXMECH_NUM_PROCESSES='two' must be an integer" in err[0]
     monkeypatch.delenv("JAXMECH_NUM_PROCESSES")
+    for var in ("SLURM_JOB_ID", "OMPI_MCA_orte_hnp_uri", "PMIX_SERVER_URI2", "JAX_COORDINATOR_ADDRESS"):
+        monkeypatch.delenv(var, raising=False)  # no scheduler here: JAX's detection finds nothing
+    assert main(["montecarlo", "slider_crank", "--distributed", "--connect-timeout", "2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxmech: error: --distributed: jax.distributed.initialize could not "
+                                               "start from this environment"), err
+    assert not out.exists()
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -403,29 +403,29 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                       np.asarray(best_z), best_step, mode, best_ref, rho, step_check)
 
 
-def _checked_best(history, z_last, make_checked_loss, dt, draws, replicated=None):
+def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated=None):
     """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose loss at
     ``dt / 4`` agrees with its loss at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
     :data:`STEP_CHECK_CANDIDATES` best; the best of them, marked not converged, when none does.
 
     Candidates are the iterates at the final ``ε`` (no continuation factor; their loss at ``dt`` is in
     the history); without history, the initial one.  One compilation: the loss at ``dt / 4``.
-    ``make_checked_loss(dt=…)`` builds the loss, jitted with ``draws`` as its argument; ``replicated``: where an
-    iterate goes (several devices).
+    ``make_checked_loss(dt=…)`` builds the loss, jitted with ``draws`` as its argument (``None``: the loss's own
+    plants); ``replicated``: where an iterate goes (several devices).
     """
     final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
     ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
     refined_dt = dt / convergence.REFINE
     # the same law, a quarter of the step
     refined_loss = make_checked_loss(dt=refined_dt, floor_dt=dt)[0]
-    at_refined_jit = jax.jit(lambda z, d: refined_loss(z, None, d))
+    at_refined_jit = jax.jit(lambda z, d: refined_loss(z) if d is None else refined_loss(z, None, d))
     place = (lambda z: z) if replicated is None else (lambda z: distributed.to_global(np.asarray(z), replicated))  # noqa: E731
     at_refined = lambda z: at_refined_jit(place(z), draws)  # noqa: E731
     if ranked:
         candidates = [(h["step"], jnp.asarray(h["z"]), h["loss"], h.get("not_ok", 0)) for h in ranked]
     else:
         coarse_loss = make_checked_loss(dt=dt)[0]
-        value, status = jax.jit(lambda z, d: coarse_loss(z, None, d))(place(z_last), draws)
+        value, status = jax.jit(lambda z, d: coarse_loss(z) if d is None else coarse_loss(z, None, d))(place(z_last), draws)
         candidates = [(None, z_last, float(value), int(np.sum(distributed.to_host(status) != jm.Status.OK)))]
     rejected = []
     for step, z, coarse, not_ok in candidates:
