@@ -69,12 +69,12 @@ def worker(a) -> None:
 
 
 def _difference(a, b) -> float:
-    """The largest ``|a - b|`` where both are finite; inf where one is NaN and the other not."""
+    """The largest ``|a - b|`` where both are finite; inf where a NaN or an infinity is not in both."""
     import numpy as np
 
-    if (np.isnan(a) != np.isnan(b)).any():
+    both = np.isfinite(a) & np.isfinite(b)
+    if not np.array_equal(a[~both], b[~both], equal_nan=True):  # NaN and inf must match exactly
         return float("inf")
-    both = ~np.isnan(a)
     return float(np.max(np.abs(a[both] - b[both]), initial=0.0))
 
 
