@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 from _distributed_worker import STUDY  # noqa: E402
 
 WORKER = ROOT / "tests" / "_distributed_worker.py"
-TIMEOUT = 420.0
-"""The whole test's bound [s] (every process is killed by then); it takes well under a minute on a quiet machine."""
+TIMEOUT = 600.0
+"""The whole test's bound [s] (every process is killed by then); it took 331 s at load average 8-9 on 2 cores."""
 
 
 def _free_port() -> int:
