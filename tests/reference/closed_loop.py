@@ -137,9 +137,10 @@ def closed_loop(name: str, plant: dict, controller: dict, gains: Gains, q_d: flo
 
 
 def rk4(f, q0: float, qd0: float, t_final: float, dt: float, save_every: int = 1):
-    """Classical RK4 on ``q̈ = f(t, q, q̇).qdd``; returns the saved times, states and observations."""
+    """Classical RK4 on ``q̈ = f(t, q, q̇).qdd`` (a scalar or a vector state); returns the saved times, states and
+    observations."""
     steps = round(t_final / dt)
-    q, v = float(q0), float(qd0)
+    q, v = (float(q0), float(qd0)) if np.ndim(q0) == 0 else (np.asarray(q0, float), np.asarray(qd0, float))
     ts, qs, vs, obs = [], [], [], []
     for k in range(steps + 1):
         t = k * dt

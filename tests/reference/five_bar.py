@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .closed_loop import rk4  # noqa: F401  (the same classical RK4, on a vector state)
+
 
 class Model(NamedTuple):
     Q: np.ndarray
@@ -133,27 +135,3 @@ def closed_loop(plant: dict, controller: dict, Lambda, K, eps, alpha_bar, alpha,
     return evaluate
 
 
-def rk4(f, q0, qd0, t_final: float, dt: float, save_every: int = 1):
-    """Classical RK4 on ``q̈ = f(t, q, q̇).qdd`` (vector state); returns the saved times, states and observations."""
-    steps = round(t_final / dt)
-    q, v = np.asarray(q0, float), np.asarray(qd0, float)
-    ts, qs, vs, obs = [], [], [], []
-    for k in range(steps + 1):
-        t = k * dt
-        if k % save_every == 0:
-            ts.append(t)
-            qs.append(q)
-            vs.append(v)
-            obs.append(f(t, q, v))
-        if k == steps:
-            break
-        a1 = f(t, q, v).qdd
-        q2, v2 = q + 0.5 * dt * v, v + 0.5 * dt * a1
-        a2 = f(t + 0.5 * dt, q2, v2).qdd
-        q3, v3 = q + 0.5 * dt * v2, v + 0.5 * dt * a2
-        a3 = f(t + 0.5 * dt, q3, v3).qdd
-        q4, v4 = q + dt * v3, v + dt * a3
-        a4 = f(t + dt, q4, v4).qdd
-        q = q + dt * (v + 2 * v2 + 2 * v3 + v4) / 6
-        v = v + dt * (a1 + 2 * a2 + 2 * a3 + a4) / 6
-    return np.array(ts), np.array(qs), np.array(vs), obs
