@@ -11,7 +11,7 @@ import pytest  # noqa: E402
 
 import jaxmech as jm  # noqa: E402
 
-ALL = ("slider_crank", "quick_return", "toggle", "four_bar")
+ALL = ("slider_crank", "quick_return", "toggle", "four_bar", "five_bar")
 PAPER = ("slider_crank", "quick_return", "toggle")
 
 # the range of the paper's motion for each mechanism (where the reductions are regular)
@@ -20,13 +20,26 @@ Q_RANGE = {
     "quick_return": (0.0, 2 * np.pi),
     "toggle": (0.0, 2 * np.pi),
     "four_bar": (0.0, 2 * np.pi),
+    # two angles: a box of ±0.3 rad about the default start, inside the "up" assembly mode and clear of both
+    # singularities (its smallest |det Φ_p|/ℓ² is 0.47; at ±0.4 rad it reaches 0.08 and at ±0.5 the loop opens)
+    "five_bar": (np.array(jm.GEOMETRIES["five_bar"].q0) - 0.3, np.array(jm.GEOMETRIES["five_bar"].q0) + 0.3),
 }
 
 
-@pytest.fixture(autouse=True, scope="session")
-def _compilation_cache_in_tmp(tmp_path_factory):
-    """The CLI's persistent compilation cache (in-process and in subprocesses) lives in a session temporary folder."""
-    os.environ["JAXMECH_CACHE_DIR"] = str(tmp_path_factory.mktemp("xla-cache"))
+def pytest_sessionstart(session):
+    """One persistent compilation cache for the whole run, in its temporary folder, set before the test modules
+    are imported (JAX decides at its first compilation whether a cache is used): every program is compiled once,
+    by whichever test first needs it, for the in-process tests, the CLI's subprocesses and both pytest-xdist
+    workers, which share the run's base folder; another test that builds the same program reads it back."""
+    base = session.config._tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # .../pytest-N/popen-gwK: the workers' common parent
+        base = base.parent
+    cache = base / "xla-cache"
+    cache.mkdir(exist_ok=True)
+    os.environ["JAXMECH_CACHE_DIR"] = str(cache)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @pytest.fixture
@@ -36,8 +49,9 @@ def rng():
 
 def random_states(name, rng, count):
     lo, hi = Q_RANGE[name]
-    q = rng.uniform(lo, hi, size=(count, 1))
-    qd = rng.normal(scale=3.0, size=(count, 1))
+    dof = jm.GEOMETRIES[name].dof
+    q = rng.uniform(lo, hi, size=(count, dof))
+    qd = rng.normal(scale=3.0, size=(count, dof))
     return q, qd
 
 

@@ -10,6 +10,9 @@ computed and exits 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import hashlib
+import json
 import math
 import os
 import sys
@@ -70,8 +73,64 @@ def _param_pair(text: str):
         raise argparse.ArgumentTypeError(f"--param {text!r}: {v!r} is not a number") from None
 
 
+def _floats(text: str):
+    """``"1.2"`` -> 1.2; ``"2.26,0.88"`` -> (2.26, 0.88): one value per independent coordinate (or constraint)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number or a comma-separated list of numbers") from None
+    return values[0] if len(values) == 1 else values
+
+
+def _gain_value(text: str):
+    """``"5"`` -> 5.0; ``"6,1.5;-1,5"`` -> the 2 × 2 matrix with rows (6, 1.5) and (−1, 5) (a matrix gain: Λ, K)."""
+    import numpy as np
+
+    try:
+        rows = [[float(v) for v in row.split(",")] for row in text.split(";")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number or a matrix 'a,b;c,d'") from None
+    if len(rows) == 1 and len(rows[0]) == 1:
+        return rows[0][0]
+    if len({len(r) for r in rows}) != 1 or len(rows) != len(rows[0]):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a square matrix 'a,b;c,d' (rows separated by ';')")
+    return np.array(rows)
+
+
+def _gain_text(value) -> str:
+    """A gain for a title: ``5`` or ``[[6, 1.5], [-1, 5]]``."""
+    import numpy as np
+
+    v = np.asarray(value, float)
+    return f"{float(v):g}" if v.ndim == 0 else str(np.round(v, 4).tolist())
+
+
 def _add_mechanism(parser, names):
     parser.add_argument("mechanism", metavar="MECH", help=f"one of: {', '.join(names)}")
+
+
+DISTRIBUTED_ENV = {"coordinator": "JAXMECH_COORDINATOR", "num_processes": "JAXMECH_NUM_PROCESSES",
+                   "process_id": "JAXMECH_PROCESS_ID"}
+"""Environment variables a launcher may set in place of --coordinator, --num-processes, --process-id."""
+DISTRIBUTED_FLAGS = {"coordinator": "--coordinator", "num_processes": "--num-processes", "process_id": "--process-id"}
+
+
+def _add_distributed(parser):
+    """Flags of a run over several processes (hosts) with jax.distributed (docs/scaling.md)."""
+    group = parser.add_argument_group(
+        "several processes (jax.distributed; docs/scaling.md)",
+        "Start the same command once per process; each runs its share of the plants on its devices, process 0 "
+        "writes every file (OUT must be a folder all processes see). In place of the three flags: the environment "
+        f"variables {', '.join(DISTRIBUTED_ENV.values())}, or --distributed for JAX's detection (SLURM, Open MPI, ...).")
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="address of process 0, which listens on PORT (the same in every process)")
+    group.add_argument("--num-processes", type=int, default=None, metavar="N", help="number of processes")
+    group.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id, 0 … N-1")
+    group.add_argument("--distributed", action="store_true",
+                       help="take what the three flags do not give from the scheduler's environment "
+                            "(jax.distributed.initialize's cluster detection: SLURM's srun, Open MPI's mpirun, ...)")
+    group.add_argument("--connect-timeout", type=float, default=300.0, metavar="S",
+                       help="seconds to wait for every process to reach the coordinator (default 300)")
 
 
 def _add_gains(parser, names=("Lambda", "K", "eps", "alpha_bar", "alpha")):
@@ -82,7 +141,9 @@ def _add_gains(parser, names=("Lambda", "K", "eps", "alpha_bar", "alpha")):
     for name in names:
         text, flag = GAIN_HELP[name]
         default = getattr(Gains(), name)
-        group.add_argument(f"--{flag}", dest=name, type=float, default=default, help=f"{text} (default {default:g})")
+        kind = _gain_value if name in ("Lambda", "K") else float
+        matrix = "; a matrix as 'a,b;c,d'" if name in ("Lambda", "K") else ""
+        group.add_argument(f"--{flag}", dest=name, type=kind, default=default, help=f"{text} (default {default:g}{matrix})")
     return group
 
 
@@ -129,14 +190,16 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--reference", choices=["setpoint", "quintic", "periodic"], default="setpoint",
                      help="setpoint: constant target; quintic: smooth move q0 → target in --duration; periodic: "
                           "target + amplitude·sin(2πt/period) (default setpoint)")
-    ref.add_argument("--q0", type=float, default=None, help="initial crank angle [rad] (default: the paper's)")
-    ref.add_argument("--qd0", type=float, default=0.0, help="initial crank rate [rad/s] (default 0)")
-    ref.add_argument("--target", type=float, default=None, help="target crank angle θ_d [rad] (default: the paper's)")
+    ref.add_argument("--q0", type=_floats, default=None,
+                     help="initial crank angle [rad] (default: the paper's); several coordinates as 'a,b' (five_bar)")
+    ref.add_argument("--qd0", type=_floats, default=0.0, help="initial crank rate [rad/s] (default 0; 'a,b' for several)")
+    ref.add_argument("--target", type=_floats, default=None,
+                     help="target crank angle θ_d [rad] (default: the paper's); 'a,b' for several")
     ref.add_argument("--duration", type=float, default=0.5, help="quintic move time [s] (default 0.5)")
     ref.add_argument("--amplitude", type=float, default=0.2, help="periodic amplitude [rad] (default 0.2)")
     ref.add_argument("--period", type=float, default=1.0, help="periodic period [s] (default 1)")
-    ref.add_argument("--lambda-d", type=float, default=paper.LAMBDA_D,
-                     help=f"desired multiplier λ_d [N] (default {paper.LAMBDA_D:g})")
+    ref.add_argument("--lambda-d", type=_floats, default=paper.LAMBDA_D,
+                     help=f"desired multiplier λ_d [N] (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     ld = s.add_argument_group("loads on the sliders")
     ld.add_argument("--slider-force", type=float, default=0.0,
                     help="known force along +x on every slider (P, F_E, F_C), compensated by the controller [N]")
@@ -188,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--devices", type=int, default=None,
                     help="host CPU devices to shard over (default: one per core); ignored on GPU/TPU")
     mc.add_argument("--out", default=None, help="output folder (default ./out/montecarlo-MECH)")
+    _add_distributed(mc)
 
     an = sub.add_parser("animate", help="GIF of the linkage moving under the controller",
                         description="Simulate MECH under the SMC (paper gains by default) and write a GIF drawn from "
@@ -195,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
                         epilog=EPILOG_UNITS)
     _add_mechanism(an, names)
     _add_gains(an, ("Lambda", "K", "eps"))
-    an.add_argument("--target", type=float, default=None, help="θ_d [rad] (default: the paper's)")
+    an.add_argument("--target", type=_floats, default=None, help="θ_d [rad] (default: the paper's); 'a,b' for several")
     an.add_argument("--t-final", type=float, default=1.5, help="simulated time [s] (default 1.5)")
     an.add_argument("--fps", type=float, default=20.0, help="frames per second of simulated time (default 20)")
     an.add_argument("--out", default="motion.gif", help="GIF to write; its folder must exist (default motion.gif)")
@@ -245,7 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--compare-budget", type=int, default=None, metavar="ROLLOUTS",
                     help="rollouts for each gradient-free method with --compare (default: as many as the gradient run "
                          "used; e.g. 5x that to test whether the gradient gets there with 5x fewer)")
+    tu.add_argument("--devices", type=int, default=None,
+                    help="host CPU devices to shard the training batch over (default 1); ignored on GPU/TPU")
     tu.add_argument("--out", default=None, help="output folder (default ./out/tune-MECH)")
+    _add_distributed(tu)
 
     sub.add_parser("models", help="print each mechanism's model at its initial configuration",
                    description="Print, for each mechanism, its parameters, Q, M, A = LᵀML, L, N_G and λ at rest at the "
@@ -298,6 +365,82 @@ def _output(path):
     return ensure_writable_dir(path)
 
 
+def _shared_output(path):
+    """The output folder of a command that may run over several processes: process 0 creates it, the others
+    check that they see it (one error in all of them)."""
+    from .. import distributed
+
+    return distributed.shared_dir(path)
+
+
+def _distributed_settings(args):
+    """``(coordinator, num_processes, process_id, auto)`` from the flags (first) and the environment, checked;
+    ``None`` for a run in one process.  Nothing is started here."""
+    if not hasattr(args, "coordinator"):
+        return None
+    from ..distributed import parse_address
+
+    values, names = {}, {}
+    for key, env in DISTRIBUTED_ENV.items():
+        value, names[key] = getattr(args, key), DISTRIBUTED_FLAGS[key]
+        if value is None and os.environ.get(env, "").strip():
+            value, names[key] = os.environ[env].strip(), env
+            if key != "coordinator":
+                try:
+                    value = int(value)
+                except ValueError:
+                    raise ValueError(f"{env}={value!r} must be an integer") from None
+        values[key] = value
+    given = [k for k, v in values.items() if v is not None]
+    if not given and not args.distributed:
+        return None
+    if not args.distributed and len(given) < 3:
+        missing = ", ".join(DISTRIBUTED_FLAGS[k] for k in values if values[k] is None)
+        raise ValueError(f"--coordinator, --num-processes and --process-id go together (or add --distributed to take "
+                         f"the rest from the scheduler's environment): missing {missing}")
+    n, i = values["num_processes"], values["process_id"]
+    if n is not None and n < 1:
+        raise ValueError(f"{names['num_processes']}={n} must be >= 1")
+    if i is not None and i < 0:
+        raise ValueError(f"{names['process_id']}={i} must be >= 0")
+    if n is not None and i is not None and i >= n:
+        raise ValueError(f"{names['process_id']}={i} must be < {names['num_processes']}={n} (process ids are 0 … {n - 1})")
+    if values["coordinator"] is not None:
+        parse_address(values["coordinator"])
+    if not (math.isfinite(args.connect_timeout) and args.connect_timeout > 0):
+        raise ValueError(f"--connect-timeout={args.connect_timeout} must be > 0")
+    return values["coordinator"], n, i, bool(args.distributed)
+
+
+def _settings_hash(args) -> str:
+    """A hash of the command's settings, without what may differ between its processes (id, devices)."""
+    skip = {"process_id", "devices", "connect_timeout", "coordinator", "distributed", "num_processes"}
+    kept = {k: v for k, v in sorted(vars(args).items()) if k not in skip}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _start_distributed(args, settings) -> None:
+    """Start jax.distributed for ``settings`` (:func:`_distributed_settings`); ``ValueError`` on a bad start."""
+    from .. import distributed
+
+    coordinator, n, i, auto = settings
+    if not auto:
+        distributed.initialize(coordinator, n, i, config_hash=_settings_hash(args), timeout=args.connect_timeout)
+        return
+    import jax
+
+    try:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    except (AttributeError, KeyError, ValueError):  # pragma: no cover - versions without the option
+        pass
+    try:
+        jax.distributed.initialize(coordinator, n, i, initialization_timeout=max(1, math.ceil(args.connect_timeout)))
+    except (ValueError, RuntimeError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"--distributed: jax.distributed.initialize could not start from this environment ({first})") from None
+    distributed.check_same(_settings_hash(args), "command line")
+
+
 # ---------------------------------------------------------------------------------------
 # Commands
 # ---------------------------------------------------------------------------------------
@@ -311,23 +454,35 @@ def _cmd_models(args) -> int:
     from ..dynamics import multipliers
     from ..mechanisms import GEOMETRIES, mechanism
 
+    import jax
+
+    @jax.jit
+    def model(mech, q):  # compiled: op by op the five mechanisms' terms take tens of seconds
+        Q = kinematics.full_coordinates(mech, q)
+        return (Q, terms.mass_matrix(mech, Q), kinematics.velocity_map(mech, q), terms.reduced_inertia(mech, q),
+                terms.gravity_vector(mech, Q), multipliers(mech, q, jnp.zeros_like(q), jnp.zeros(mech.n)))
+
     np.set_printoptions(precision=6, suppress=False, linewidth=120)
     for name, geo in GEOMETRIES.items():
         mech = mechanism(name)
-        q = jnp.array(geo.q0)
-        Q = kinematics.full_coordinates(mech, q)
+        q = jnp.array(geo.q0, dtype=float)
+        Q, M, L, A, NG, lam = (np.asarray(x) for x in model(mech, q))
         print(f"== {name}: {geo.description}")
         print("   params: " + ", ".join(f"{k}={float(v):.6g}" for k, v in mech.params.items()))
-        print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {geo.coordinates[-1]} = {geo.q0[0]}")
-        print(f"   M(Q) =\n{np.asarray(terms.mass_matrix(mech, Q))}")
-        print(f"   L = {np.asarray(kinematics.velocity_map(mech, q))[:, 0]},  A = LᵀML = "
-              f"{float(terms.reduced_inertia(mech, q)[0, 0]):.6g} kg·m²")
-        print(f"   N_G = {np.asarray(terms.gravity_vector(mech, Q))},  λ at rest (U = 0) = "
-              f"{np.asarray(multipliers(mech, q, jnp.zeros(1), jnp.zeros(mech.n)))} N")
+        at = ", ".join(f"{c} = {v}" for c, v in zip(geo.coordinates[geo.n_dependent:], geo.q0))
+        print(f"   Q = [{', '.join(geo.coordinates)}] = {np.asarray(Q)} at {at}")
+        print(f"   M(Q) =\n{M}")
+        if geo.dof == 1:
+            print(f"   L = {L[:, 0]},  A = LᵀML = {float(A[0, 0]):.6g} kg·m²")
+        else:
+            print(f"   L =\n{L}\n   A = LᵀML [kg·m²] =\n{A}")
+        print(f"   N_G = {NG},  λ at rest (U = 0) = {lam} N")
     return 0
 
 
 def _cmd_simulate(args) -> int:
+    import numpy as np
+
     from .. import metrics
     from ..convergence import REFINE, compare
     from ..io import write_json, write_npz
@@ -340,9 +495,15 @@ def _cmd_simulate(args) -> int:
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
     geo = mech.geometry
-    q0 = geo.q0[0] if args.q0 is None else args.q0
-    target = geo.q_target[0] if args.target is None else args.target
-    check_assembly(mech, [q0])
+    one = lambda x: x[0] if len(x) == 1 else list(x)  # noqa: E731  a float for one coordinate
+    q0 = one(geo.q0) if args.q0 is None else args.q0
+    target = one(geo.q_target) if args.target is None else args.target
+    qd0 = args.qd0 if np.ndim(args.qd0) or geo.dof == 1 else [args.qd0] * geo.dof
+    for what, v in (("q0", q0), ("target", target), ("qd0", qd0)):
+        if np.size(v) != geo.dof:
+            raise ValueError(f"--{what} {v}: {mech.name} has {geo.dof} independent coordinate(s) "
+                             f"{geo.coordinates[geo.n_dependent:]}")
+    check_assembly(mech, np.atleast_1d(q0))
     if args.reference == "setpoint":
         ref = setpoint(target, args.lambda_d)
     elif args.reference == "quintic":
@@ -366,7 +527,8 @@ def _cmd_simulate(args) -> int:
     n_steps = round(args.t_final / dt)
     print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps) ...",
           file=sys.stderr)
-    run = lambda h, k: simulate(mech, gains, ref, [q0], [args.qd0], args.t_final, h, regressor=args.regressor,  # noqa: E731
+    run = lambda h, k: simulate(mech, gains, ref, np.atleast_1d(q0), np.atleast_1d(qd0), args.t_final, h,  # noqa: E731
+                                regressor=args.regressor,
                                 switching=args.switching, integrator=args.integrator, save_every=k, loads=loads)
     traj = run(dt, save_every)
     check = None
@@ -389,8 +551,9 @@ def _cmd_simulate(args) -> int:
     write_npz(out / "trajectory.npz", status=traj.status, t_status=traj.t_status, **fields)
     write_json(out / "summary.json", summary)
     panels = ["theta", "tau", "s1", "lam"] + (["xB" if geo.sliders[0] == "B" else "xC"] if geo.sliders else []) + ["f1"]
-    panel_figure(out / "response.png", f"{mech.name}: Λ = {gains.Lambda:g}, K = {gains.K:g}, ε = {gains.eps:g}", panels,
-                 [(mech.name, traj)], {"theta": target, "lam": args.lambda_d})
+    lines = {k: v for k, v in (("theta", target), ("lam", args.lambda_d)) if np.ndim(v) == 0}  # scalars: dashed lines
+    panel_figure(out / "response.png", f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, "
+                 f"ε = {gains.eps:g}", panels, [(mech.name, traj)], lines)
     m = summary["metrics"]
     print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
           f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
@@ -452,20 +615,24 @@ def _cmd_montecarlo(args) -> int:
     gains = _gains(args)
     check_gains(gains, mech)
     dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, gains=gains)
-    out = _output(args.out or Path("out") / f"montecarlo-{mech.name}")
+    out = _shared_output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
-    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s), dt = {dt:g} s ...", file=sys.stderr)
+    processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s){processes}, dt = {dt:g} s ...",
+          file=sys.stderr)
     result = monte_carlo(mech, gains, setpoint(geo.q_target, args.lambda_d), spread, args.n, args.seed,
                          t_final=args.t_final, dt=dt, chunk_size=args.chunk, memory_mb=args.memory_mb, out_dir=out,
                          progress=ProgressBar("samples"), step_check=args.step_check)
+    s = result.summary
+    if jax.process_index() != 0:  # process 0 writes every file
+        return 0 if s["ok"] else 1
     write_npz(out / "samples.npz", index=result.index, mu=result.mu, q0=result.q0, slider_force=result.slider_force,
               status=result.status, t_status=result.t_status, rejected=result.rejected, t_envelope=result.t_envelope,
               theta=result.theta, tau=result.tau, lam=result.lam,
               **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
     write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100], "dt": dt,
-                                      "devices": len(jax.devices())})
+                                      "devices": len(jax.devices()), "processes": jax.process_count()})
     montecarlo_figures(out, result, geo.q_target[0], mech.name)
-    s = result.summary
     st = s["metrics"]["settling_time_2pct_final"]
     pt = s["metrics"]["peak_torque"]
     print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {st['p50']} s, "
@@ -480,6 +647,8 @@ def _cmd_montecarlo(args) -> int:
 
 
 def _cmd_animate(args) -> int:
+    import numpy as np
+
     from .. import paper
     from ..mechanisms import mechanism
     from ..reference import setpoint
@@ -495,14 +664,17 @@ def _cmd_animate(args) -> int:
         raise ValueError(f"output folder {str(out.parent)!r} is not writable")
     mech = mechanism(args.mechanism)
     geo = mech.geometry
-    target = geo.q_target[0] if args.target is None else args.target
+    target = (geo.q_target[0] if geo.dof == 1 else list(geo.q_target)) if args.target is None else args.target
+    if np.size(target) != geo.dof:
+        raise ValueError(f"--target {target}: {mech.name} has {geo.dof} independent coordinate(s)")
     gains = _gains(args)
     check_gains(gains, mech)
     dt = suggested_dt(mech, geo.q0, target, gains=gains)
     frame_steps = max(1, round(1.0 / (args.fps * dt)))
     t_final = max(1, round(args.t_final / dt) // frame_steps) * frame_steps * dt
     traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps)
-    animate(mech, traj, out, fps=args.fps, title=f"{mech.name}: Λ = {gains.Lambda:g}, K = {gains.K:g}, ε = {gains.eps:g}")
+    animate(mech, traj, out, fps=args.fps,
+            title=f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, ε = {gains.eps:g}")
     print(f"wrote {out} ({len(traj.t)} frames)")
     return 0
 
@@ -540,7 +712,10 @@ def _cmd_tune(args) -> int:
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
     objective = Objective.preset(args.objective, torque_limit=limit)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
-    out = _output(args.out or Path("out") / f"tune-{mech.name}")
+    out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
+    import jax
+
+    writer = jax.process_index() == 0  # with several processes, process 0 writes every file
 
     result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optimizer, spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
@@ -549,16 +724,17 @@ def _cmd_tune(args) -> int:
     gains = g.as_dict()
     # the reported figures at a step where they are converged (the tuned layer may need a finer one than training)
     after, after_check = converged_simulation(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every)
-    write_json(out / "gains.json", gains)
     written = [out / "gains.json"]
-    if result.reference.kind != ref.kind:  # the tuned gains go with a shaped reference (move_time, move_knots[n])
+    if writer:
+        write_json(out / "gains.json", gains)
+    if result.reference.kind != ref.kind and writer:  # the tuned gains go with a shaped reference (move_time, move_knots[n])
         r = result.reference
         write_json(out / "reference.json", {"kind": r.kind, "q_start": np.asarray(r.q_start).tolist(),
                                             "q_end": np.asarray(r.q_end).tolist(), "duration": float(r.duration),
                                             "lambda_d": np.asarray(r.lambda_d).tolist(),
                                             **({"points": np.asarray(r.points).tolist()} if r.kind == "spline" else {})})
         written.append(out / "reference.json")
-    comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare else None
+    comparison = _compare(mech, objective, ref, names, result, spread, args, dt, out) if args.compare and writer else None
     written += [out / "history.json", out / "tuned.png", out / "loss.png"]
     heldout = None
     if spread is not None:
@@ -566,20 +742,24 @@ def _cmd_tune(args) -> int:
         runs = validate.held_out(mech, {"paper gains": paper.GAINS, "tuned": (g, result.reference)}, spread, ref,
                                  n=args.validation, seed=1, t_final=args.t_final, dt=min(before_check.dt, after_check.dt))
         heldout = validate.compare(runs)
-        heldout_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
+        if writer:
+            heldout_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
         written.append(out / "heldout_envelope.png")
+    if not writer:
+        return 0
     write_json(out / "history.json", {"history": result.history, "objective": objective.weights, "torque_limit": limit,
                                       "names": list(names), "before": metrics.summary(before),
                                       "after": metrics.summary(after), "comparison": comparison, "held_out": heldout,
                                       "step_check": {"training": result.step_check, "before": before_check.as_dict(),
                                                      "after": after_check.as_dict()}})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
-                 [("paper gains", before), ("tuned", after)], {"theta": geo.q_target[0], "lam": paper.LAMBDA_D})
+                 [("paper gains", before), ("tuned", after)],
+                 {"theta": geo.q_target[0], "lam": paper.LAMBDA_D} if geo.dof == 1 else {"lam": paper.LAMBDA_D})
     loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
     move = f", move_time={float(result.reference.duration):.4g} s" if result.reference.kind != ref.kind else ""
-    shown = {k: (f"{v:.4g}" if isinstance(v, float) else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]")
-             for k, v in gains.items()}
+    shown = {k: (f"{v:.4g}" if isinstance(v, float) else _gain_text(v) if isinstance(v, list)
+                 else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]") for k, v in gains.items()}
     print(f"tuned (best training loss, step {result.best_step}) {', '.join(f'{k}={v}' for k, v in shown.items())}{move}")
     train = result.step_check
     print(f"training step check (best iterate's losses at dt = {train['dt']:g} s against {train['refined_dt']:g} s): "
@@ -650,6 +830,21 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _quiet_unless_writer(command):
+    """Processes other than 0 of a run over several processes print nothing (their errors are printed after)."""
+    if command not in ("montecarlo", "tune"):
+        yield
+        return
+    import jax
+
+    if jax.process_index() == 0:
+        yield
+        return
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null), contextlib.redirect_stderr(null):
+        yield
+
+
 COMMANDS = {"reproduce": _cmd_reproduce, "simulate": _cmd_simulate, "montecarlo": _cmd_montecarlo,
             "animate": _cmd_animate, "tune": _cmd_tune, "models": _cmd_models}
 
@@ -662,10 +857,18 @@ def main(argv=None) -> int:
     if getattr(args, "devices", None) is not None and args.devices < 1:
         print(f"jaxmech: error: --devices={args.devices} must be >= 1", file=sys.stderr)
         return 2
+    try:
+        settings = _distributed_settings(args)
+    except ValueError as exc:
+        print(f"jaxmech: error: {exc}", file=sys.stderr)
+        return 2
     _setup_jax(devices=getattr(args, "devices", None) or (os.cpu_count() if args.command in ("montecarlo", "reproduce") else None))
     warnings.showwarning = _warning_line
     try:
-        return COMMANDS[args.command](args)
+        if settings is not None:
+            _start_distributed(args, settings)
+        with _quiet_unless_writer(args.command):
+            return COMMANDS[args.command](args)
     except ValueError as exc:
         print(f"jaxmech: error: {exc}", file=sys.stderr)
         return 2
