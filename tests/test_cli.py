@@ -192,10 +192,9 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
         # (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
         (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.1, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
-    # one draw per robustness study (the statistics of many are test_montecarlo's): the quick-return's robustness
-    # runs (1 µs) and their checks at dt/4 are half of this test's time.  In-process (the command line's own
-    # process is tested by test_help_explains_units): no second start-up of jax
-    rc = main(["reproduce", "--out", str(out), "--draws", "1", "--tuned", str(tuned)])
+    # two draws: the quick-return's robustness runs (1 µs) and their checks at dt/4 dominate this test.  In-process
+    # (the command line's own process is tested by test_help_explains_units): no second start-up of jax
+    rc = main(["reproduce", "--out", str(out), "--draws", "2", "--tuned", str(tuned)])
     err = capsys.readouterr().err
     assert rc == 0, err
     assert "[5/5]" in err  # progress
@@ -219,7 +218,7 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
     friction = next(c["measured"] for c in metrics["claims"] if c["claim"].startswith("Toggle: τ almost identical"))
     assert re.search(r"= 1\.3[6-8] % of max", friction), friction
     assert set(metrics["robustness"]) == {"slider_crank", "quick_return", "toggle"}
-    assert all(r["draws"] == 1 and r["step_check"]["converged"] for r in metrics["robustness"].values())
+    assert all(r["draws"] == 2 and r["step_check"]["converged"] for r in metrics["robustness"].values())
     assert all(c["step_check"]["converged"] for c in metrics["cases"].values())  # every claim's figures hold at dt/4
     assert "| at dt/4 |" in report
     assert "## Robustness (Monte Carlo)" in report
