@@ -48,6 +48,8 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["simulate", "toggle", "--q0", "1.2", "--param", "r3=0.05"], "cannot assemble at theta1=1.2"),
         (["simulate", "four_bar", "--friction", "0.3"], "four_bar has no sliders"),
         (["simulate", "five_bar", "--q0", "1.0"], "five_bar has 2 independent coordinate(s)"),
+        (["simulate", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
+        (["montecarlo", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
         (["simulate", "five_bar", "--Lambda", "1,2;3"], "is not a square matrix 'a,b;c,d'"),
         (["simulate", "five_bar", "--Lambda", "1,2;2,1"], "gain Lambda=[[1.0, 2.0], [2.0, 1.0]] has eigenvalues"),
         (["montecarlo", "slider_crank", "--n", "0"], "--n=0 must be >= 1"),

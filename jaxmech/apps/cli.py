@@ -82,6 +82,15 @@ def _floats(text: str):
     return values[0] if len(values) == 1 else values
 
 
+def _check_lambda_d(lambda_d, mech) -> None:
+    """``ValueError`` unless ``--lambda-d`` is one value (every constraint) or one per constraint of ``mech``."""
+    import numpy as np
+
+    if np.size(lambda_d) not in (1, mech.m):
+        raise ValueError(f"--lambda-d {','.join(f'{v:g}' for v in np.ravel(lambda_d))}: {mech.name} has {mech.m} "
+                         f"constraint(s): give one value or {mech.m}")
+
+
 def _gain_value(text: str):
     """``"5"`` -> 5.0; ``"6,1.5;-1,5"`` -> the 2 × 2 matrix with rows (6, 1.5) and (−1, 5) (a matrix gain: Λ, K)."""
     import numpy as np
@@ -240,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--seed", type=int, default=0, help="random seed (the same seed gives the same samples on any "
                                                            "number of devices and chunk size)")
     _add_gains(mc, ("Lambda", "K", "eps"))
-    mc.add_argument("--lambda-d", type=float, default=paper.LAMBDA_D, help=f"λ_d [N] (default {paper.LAMBDA_D:g})")
+    mc.add_argument("--lambda-d", type=_floats, default=paper.LAMBDA_D,
+                    help=f"λ_d [N] (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     mc.add_argument("--t-final", type=float, default=paper.T_FINAL, help=f"horizon [s] (default {paper.T_FINAL:g})")
     mc.add_argument("--dt", type=float, default=None, help="fixed RK4 step [s] (default: as for simulate)")
     mc.add_argument("--chunk", type=int, default=None, help="samples per chunk (default: from --memory-mb)")
@@ -503,6 +513,7 @@ def _cmd_simulate(args) -> int:
         if np.size(v) != geo.dof:
             raise ValueError(f"--{what} {v}: {mech.name} has {geo.dof} independent coordinate(s) "
                              f"{geo.coordinates[geo.n_dependent:]}")
+    _check_lambda_d(args.lambda_d, mech)
     check_assembly(mech, np.atleast_1d(q0))
     if args.reference == "setpoint":
         ref = setpoint(target, args.lambda_d)
@@ -612,6 +623,7 @@ def _cmd_montecarlo(args) -> int:
                     slider_force=_range(args.slider_force, "slider-force") if args.slider_force else None)
     validate_spread(spread, mech)
     check_assembly(mech, geo.q0)
+    _check_lambda_d(args.lambda_d, mech)
     gains = _gains(args)
     check_gains(gains, mech)
     dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, gains=gains)
