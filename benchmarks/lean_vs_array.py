@@ -10,7 +10,7 @@ batch from 0.8 to 1.2 of nominal, the controller knowing each plant, the paper's
 * ``lean``: ``jaxmech.simulate`` as it is (the lean derivation, fused);
 * ``array``: the same rollout of the array-code derivation (``ClosedLoop(derivation="array")``);
 * ``base``: with ``--base DIR`` (DIR holding another checkout's package renamed ``jaxmech_base``, e.g.
-  ``git -C /work/main archive main jaxmech | tar -x -C DIR && mv DIR/jaxmech DIR/jaxmech_base``) its
+  ``git archive REV jaxmech | tar -x -C DIR && mv DIR/jaxmech DIR/jaxmech_base``) its
   ``simulate``: the code before this work;
 * ``closed form``: :func:`baselines.jax_closed_form` (the slider-crank's closed form, Eq. 37's law with
   the known plant, compiled the fastest way found), the reference row of every group (for the
