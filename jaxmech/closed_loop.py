@@ -129,22 +129,19 @@ def kinematics(system: ClosedLoop, q) -> tuple[ManifoldKinematics, ManifoldKinem
     return kin, (kin if shared else manifold_kinematics(system.model, q))
 
 
-def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
-    """``(q̈, Observation)`` from the body sums; ``kin_pair``: :func:`kinematics` at ``q`` if already evaluated."""
-    plant, gains, loads, controller = system.plant, system.gains, system.loads, system.model
-    geo = plant.geometry
-    m, k, ns = plant.m, plant.dof, len(geo.sliders)
-    dtype = q.dtype
-    friction_on = bool(ns) and loads is not None and loads.friction
-    is_plant = system.controller is None
-    shared = is_plant or system.shared_kinematics
+class _LawInputs(NamedTuple):
+    q_d: jax.Array
+    lam_d: jax.Array
+    s1: jax.Array
+    Y1: jax.Array
+    LtY1: jax.Array
+    sigma: jax.Array  # σ = s1ᵀ Lᵀ Y1, the switching function's argument before the division by ε
 
-    kin, kin_c = kinematics(system, q) if kin_pair is None else kin_pair
-    sums = body_sums(plant, kin)
-    sums_c = sums if is_plant else body_sums(controller, kin_c)
-    dyn = PlantResponse(kin, sums, qd)
 
-    # the control law (Eq. 15) on the controller's model
+def _law_inputs(system: ClosedLoop, t, q, qd, kin_c, sums_c) -> _LawInputs:
+    """The reference, the sliding surface, the regressor ``Y1`` and ``σ`` of the law (Eq. 15) on the controller's model."""
+    gains, k, dtype = system.gains, system.plant.dof, q.dtype
+    shared = system.controller is None or system.shared_kinematics
     q_d, qd_d, qdd_d, lam_d = evaluate(system.reference, t)
     Lam_value, Lam_rate = value_and_rate(gains.Lambda, q, qd)  # Λ and dΛ/dt (None for a constant Λ)
     Lam = as_matrix(Lam_value, k, dtype)
@@ -164,7 +161,35 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
         LtY1 = (sums_c.A @ a + quadratic(sums_c.Gamma, qd, v) + sums_c.dV) * inv_alpha
     else:
         LtY1 = kin_c.L.T @ Y1
-    sigma = s1 @ LtY1
+    return _LawInputs(q_d, lam_d, s1, Y1, LtY1, s1 @ LtY1)
+
+
+def switch_argument(system: ClosedLoop, t, q, qd) -> jax.Array:
+    """``σ/ε`` at ``(t, q, q̇)``: the argument of the law's switching function (``sat``'s boundary layer is
+    ``|σ/ε| < 1``), from the lean derivation (:func:`jaxmech.integrators.exprb43_sat` locates the layer's edges with it)."""
+    _, kin_c = kinematics(system, q)
+    sums_c = body_sums(system.model, kin_c)
+    return _law_inputs(system, t, q, qd, kin_c, sums_c).sigma / value_at(system.gains.eps, q)
+
+
+def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
+    """``(q̈, Observation)`` from the body sums; ``kin_pair``: :func:`kinematics` at ``q`` if already evaluated."""
+    plant, gains, loads, controller = system.plant, system.gains, system.loads, system.model
+    geo = plant.geometry
+    m, k, ns = plant.m, plant.dof, len(geo.sliders)
+    dtype = q.dtype
+    friction_on = bool(ns) and loads is not None and loads.friction
+    is_plant = system.controller is None
+    shared = is_plant or system.shared_kinematics
+
+    kin, kin_c = kinematics(system, q) if kin_pair is None else kin_pair
+    sums = body_sums(plant, kin)
+    sums_c = sums if is_plant else body_sums(controller, kin_c)
+    dyn = PlantResponse(kin, sums, qd)
+
+    # the control law (Eq. 15) on the controller's model
+    law = _law_inputs(system, t, q, qd, kin_c, sums_c)
+    q_d, lam_d, s1, Y1, LtY1, sigma = law.q_d, law.lam_d, law.s1, law.Y1, law.LtY1, law.sigma
     phi = -value_at(gains.alpha_bar, q) * switch(system.switching, sigma / value_at(gains.eps, q))
     U_m = Y1 * phi - kin_c.L @ s1
     known_load = loads is not None and bool(ns)

@@ -26,6 +26,9 @@ step takes the Jacobian ``J = ∂(q̇, q̈)/∂(q, q̇)`` of the first-order rig
   the linearisation ``u̇ = F_n + J (u − u_n) + F_t (t − t_n)`` exactly through the
   φ-functions of ``dt J`` (closed form for a ``2×2`` ``J``, :func:`phi_2x2`) and
   correct for the nonlinear remainder; exact on linear constant-coefficient problems.
+* ``exprb43_sat``: ``exprb43`` with a step that crosses an edge of ``sat``'s boundary layer split
+  at the edge and re-linearised there (:func:`exprb43_sat`), so that the layer's fast mode is
+  never stepped over explicitly.
 
 The stability function of each method is :data:`STABILITY` (``R(z)`` on ``ẏ = λ y``,
 ``z = λ dt``) and :func:`amplification` gives the one-step matrix of any of them on the
@@ -137,11 +140,18 @@ class RHS:
     The rollout passes one so that the Jacobian is evaluated from a fused program
     (:mod:`jaxmech._scalarize` of :func:`jacobian`: 3.7–4.9 right-hand sides for value and
     Jacobian of the paper's mechanisms, against about 10 for AD through the fused right-hand side).
+
+    ``switch_argument(t, q, q̇)`` (optional): the argument ``σ/ε`` of the law's ``sat``, whose edges ``±1``
+    are where the right-hand side has its kinks; ``layer_linearize`` (optional): :meth:`linearize` with the
+    switching at its boundary-layer slope (:func:`jaxmech.stability.layer_linearization`).  With both,
+    :func:`exprb43_sat` splits a step at the layer's edge.
     """
 
-    def __init__(self, f, linearize):
+    def __init__(self, f, linearize, switch_argument=None, layer_linearize=None):
         self.f = f
         self.linearize = linearize
+        self.switch_argument = switch_argument
+        self.layer_linearize = layer_linearize
 
     def __call__(self, t, q, v):
         return self.f(t, q, v)
@@ -410,10 +420,9 @@ def _exprb(order: int):
     """
     kmax = order
 
-    def step(f, t, x, dt):
+    def step_from(f, lin, t, x, dt):
         q, v = x
         k = q.shape[0]
-        lin = linearize(f, t, q, v)
         if k == 1:  # elementwise: a 1×1 dot becomes a reduce that XLA:CPU fuses badly
             Jmul = lambda a, b: (b, lin.Fq[:, 0] * a + lin.Fv[:, 0] * b)  # noqa: E731   J (a, b)
         else:
@@ -473,6 +482,10 @@ def _exprb(order: int):
                       scale(dt, full(4, add(scale(-48.0, D2), scale(12.0, D3)))))
         return q + inc[0], v + inc[1]
 
+    def step(f, t, x, dt):
+        return step_from(f, linearize(f, t, *x), t, x, dt)
+
+    step.from_linearization = step_from  # the step from a given linearisation at (t, x)
     return step
 
 
@@ -481,20 +494,72 @@ exprb32 = _exprb(3)
 exprb43 = _exprb(4)
 
 
+def _layer_regime(x):
+    """``−1``, ``0`` or ``+1``: below, inside or above ``sat``'s boundary layer ``|x| < 1``."""
+    return jnp.where(jnp.abs(x) < 1.0, jnp.zeros_like(x), jnp.sign(x))
+
+
+def exprb43_sat(f, t, x, dt):
+    """:func:`exprb43`, with a step that crosses an edge of ``sat``'s boundary layer split there.
+
+    ``sat(σ/ε)`` makes the closed loop piecewise smooth: outside the layer the switching term is
+    constant, inside it is a feedback ``−ᾱσ/ε`` whose mode is fast (1.35e6 1/s on the quick-return's
+    paper move).  An exponential step is exact on the linearisation at its start, so a step that starts
+    saturated and ends inside the layer treats the layer's mode explicitly: measured on the
+    quick-return, it jumps across the whole layer (σ/ε from +72 to −4 in one 10 µs step, where the
+    closed loop settles at −0.99999) and then drifts back slowly, 2.8e-2 rad off at 1 ms.  This step
+    takes the plain :func:`exprb43` step; when ``σ/ε`` is in another regime (below, inside, above the
+    layer) at its end than at its start, it instead steps to the edge crossed (the fraction ``θ`` of
+    the step where ``σ/ε`` reaches it, linearly interpolated between the start and the plain step's
+    end), linearises there (with the layer's slope when it enters the layer) and takes the rest of the
+    step from that linearisation.  One edge per step is located; a step that crosses more goes on from
+    the first.  ``f`` must be an :class:`RHS` with ``switch_argument`` and ``layer_linearize`` (the rollout
+    of :func:`jaxmech.simulate` passes one for the ``sat`` law); for any other ``f`` it is :func:`exprb43`.
+    Cost: the plain step, ``σ/ε`` twice, and on a crossing step (a ``lax.cond``: under ``vmap`` every
+    step) two more partial steps and one more linearisation.
+    """
+    arg = getattr(f, "switch_argument", None)
+    layer_lin = getattr(f, "layer_linearize", None)
+    if arg is None or layer_lin is None:
+        return exprb43(f, t, x, dt)
+    step_from = exprb43.from_linearization
+    q, v = x
+    lin = linearize(f, t, q, v)
+    plain = step_from(f, lin, t, x, dt)
+    x0, x1 = arg(t, q, v), arg(t + dt, *plain)
+    r0, r1 = _layer_regime(x0), _layer_regime(x1)
+    crosses = r0 != r1
+
+    def split(_):
+        edge = jnp.where(r0 != 0, r0, r1)  # the edge σ/ε leaves its starting regime through
+        gap = jnp.where(crosses, x0 - x1, 1.0)  # ≠ 0 on a crossing (a safe divisor in the unselected branch)
+        theta = jnp.clip((x0 - edge) / gap, 0.0, 1.0)
+        h1 = theta * dt
+        xa = step_from(f, lin, t, x, h1)
+        ta = t + h1
+        lin_a = jax.lax.cond(r0 != 0, lambda s: layer_lin(ta, *s), lambda s: linearize(f, ta, *s), xa)
+        return step_from(f, lin_a, ta, xa, dt - h1)
+
+    return jax.lax.cond(crosses, split, lambda _: plain, None)
+
+
 # ---------------------------------------------------------------------------------------
 # Registry, orders, costs and stability functions
 # ---------------------------------------------------------------------------------------
 
 INTEGRATORS = {"rk4": rk4, "rk4_scan": rk4_scan, "euler": euler, "semi_implicit_euler": semi_implicit_euler, "heun": heun,
                "ros2": ros2, "rodas3": rodas3, "rodas4": rodas4,
-               "exprb22": exprb22, "exprb32": exprb32, "exprb43": exprb43}
+               "exprb22": exprb22, "exprb32": exprb32, "exprb43": exprb43, "exprb43_sat": exprb43_sat}
 ORDER = {"rk4": 4, "rk4_scan": 4, "euler": 1, "semi_implicit_euler": 1, "heun": 2,
-         "ros2": 2, "rodas3": 3, "rodas4": 4, "exprb22": 2, "exprb32": 3, "exprb43": 4}
+         "ros2": 2, "rodas3": 3, "rodas4": 4, "exprb22": 2, "exprb32": 3, "exprb43": 4, "exprb43_sat": 4}
 EVALUATIONS = {"rk4": 4, "rk4_scan": 4, "euler": 1, "semi_implicit_euler": 1, "heun": 2,
-               "ros2": 2, "rodas3": 4, "rodas4": 6, "exprb22": 1, "exprb32": 2, "exprb43": 3}
-"""Evaluations of ``f`` per step; the linearly implicit methods take one Jacobian (``linearize``) on top."""
-IMPLICIT = ("ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43")
+               "ros2": 2, "rodas3": 4, "rodas4": 6, "exprb22": 1, "exprb32": 2, "exprb43": 3, "exprb43_sat": 3}
+"""Evaluations of ``f`` per step; the linearly implicit methods take one Jacobian (``linearize``) on top
+(``exprb43_sat``: and ``σ/ε`` twice; on a step that crosses the layer's edge, 4 more and a second Jacobian)."""
+IMPLICIT = ("ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43", "exprb43_sat")
 """The methods that linearise ``f`` each step (and are stable for every decaying linear mode)."""
+SPLIT_AT_LAYER = ("exprb43_sat",)
+"""The methods that read ``σ/ε`` and the layer linearisation from an :class:`RHS` (the rollout passes them for ``sat``)."""
 
 STABILITY = {
     "euler": lambda z: 1.0 + z,
@@ -504,7 +569,7 @@ STABILITY = {
     "ros2": _rosenbrock_stability(ROS2),
     "rodas3": _rosenbrock_stability(RODAS3),
     "rodas4": _rosenbrock_stability(RODAS4),
-    "exprb22": jnp.exp, "exprb32": jnp.exp, "exprb43": jnp.exp,
+    "exprb22": jnp.exp, "exprb32": jnp.exp, "exprb43": jnp.exp, "exprb43_sat": jnp.exp,
 }
 """``R(z)``, ``z = λ dt``: one step on ``ẏ = λ y`` multiplies ``y`` by ``R(z)``.  (Symplectic Euler is a
 partitioned method with no scalar ``R``; :func:`amplification` covers it.)"""

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import _precision, integrators, stability
 from ._scalarize import materialised, scalarize
-from .closed_loop import ClosedLoop, acceleration, observe
+from .closed_loop import ClosedLoop, acceleration, observe, switch_argument
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
 from .integrators import INTEGRATORS
 from .kinematics import check_assembly, placement, same_kinematics
@@ -139,7 +139,12 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
             return rhs(system, t_, q_, qd_)
     linearized = maybe_fused(stability.linearization)  # the implicit steps' Jacobian
     if integrator in integrators.IMPLICIT:  # they linearise f every step: from one fused program
-        f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_))
+        kink = {}
+        if integrator in integrators.SPLIT_AT_LAYER and system.switching == "sat":  # σ/ε locates the layer's edges
+            arg, layer_lin = maybe_fused(switch_argument), maybe_fused(stability.layer_linearization)
+            kink = dict(switch_argument=lambda t_, q_, qd_: arg(system, t_, q_, qd_),
+                        layer_linearize=lambda t_, q_, qd_: layer_lin(system, t_, q_, qd_))
+        f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_), **kink)
     check_step = step_check and integrator not in integrators.IMPLICIT  # those are stable on every decaying mode
     no_check = stability.no_check(q0)
     layer = maybe_fused(stability.layer_linearization)
