@@ -119,6 +119,8 @@ def switch(name: str, x):
         return jnp.tanh(x)
     if name in ("sat_layer", "tanh_layer", "softsat_layer"):
         return _layer_slope(switch(name[:-6], x), x)
+    if name == "sat_flat":  # sat's value with the slope 0 of its saturated parts (jaxmech.stability.saturated_linearization)
+        return jax.lax.stop_gradient(jnp.clip(x, -1.0, 1.0))
 
     if name == "softsat":
         b = SOFTSAT_SHARPNESS

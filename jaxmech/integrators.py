@@ -143,15 +143,18 @@ class RHS:
 
     ``switch_argument(t, q, q̇)`` (optional): the argument ``σ/ε`` of the law's ``sat``, whose edges ``±1``
     are where the right-hand side has its kinks; ``layer_linearize`` (optional): :meth:`linearize` with the
-    switching at its boundary-layer slope (:func:`jaxmech.stability.layer_linearization`).  With both,
-    :func:`exprb43_sat` splits a step at the layer's edge.
+    switching at its boundary-layer slope (:func:`jaxmech.stability.layer_linearization`);
+    ``saturated_linearize`` (optional): with ``sat`` at its saturated slope 0
+    (:func:`jaxmech.stability.saturated_linearization`).  With all three, :func:`exprb43_sat` splits a step
+    at the layer's edge.
     """
 
-    def __init__(self, f, linearize, switch_argument=None, layer_linearize=None):
+    def __init__(self, f, linearize, switch_argument=None, layer_linearize=None, saturated_linearize=None):
         self.f = f
         self.linearize = linearize
         self.switch_argument = switch_argument
         self.layer_linearize = layer_linearize
+        self.saturated_linearize = saturated_linearize
 
     def __call__(self, t, q, v):
         return self.f(t, q, v)
@@ -499,6 +502,13 @@ def _layer_regime(x):
     return jnp.where(jnp.abs(x) < 1.0, jnp.zeros_like(x), jnp.sign(x))
 
 
+MAX_EDGES = 4
+"""Edges of ``sat``'s layer :func:`exprb43_sat` locates in one step (the last piece goes on from there)."""
+
+EDGE_ITERATIONS = 4
+"""Illinois (regula falsi) iterations that place a split at the layer's edge, each one partial step."""
+
+
 def exprb43_sat(f, t, x, dt):
     """:func:`exprb43`, with a step that crosses an edge of ``sat``'s boundary layer split there.
 
@@ -506,41 +516,88 @@ def exprb43_sat(f, t, x, dt):
     constant, inside it is a feedback ``−ᾱσ/ε`` whose mode is fast (1.35e6 1/s on the quick-return's
     paper move).  An exponential step is exact on the linearisation at its start, so a step that starts
     saturated and ends inside the layer treats the layer's mode explicitly: measured on the
-    quick-return, it jumps across the whole layer (σ/ε from +72 to −4 in one 10 µs step, where the
-    closed loop settles at −0.99999) and then drifts back slowly, 2.8e-2 rad off at 1 ms.  This step
-    takes the plain :func:`exprb43` step; when ``σ/ε`` is in another regime (below, inside, above the
-    layer) at its end than at its start, it instead steps to the edge crossed (the fraction ``θ`` of
-    the step where ``σ/ε`` reaches it, linearly interpolated between the start and the plain step's
-    end), linearises there (with the layer's slope when it enters the layer) and takes the rest of the
-    step from that linearisation.  One edge per step is located; a step that crosses more goes on from
-    the first.  ``f`` must be an :class:`RHS` with ``switch_argument`` and ``layer_linearize`` (the rollout
-    of :func:`jaxmech.simulate` passes one for the ``sat`` law); for any other ``f`` it is :func:`exprb43`.
-    Cost: the plain step, ``σ/ε`` twice, and on a crossing step (a ``lax.cond``: under ``vmap`` every
-    step) two more partial steps and one more linearisation.
+    quick-return, plain ``exprb43`` jumps across the whole layer (σ/ε from +72 to −4 in one 10 µs step,
+    where the closed loop settles at −0.99999) and then drifts back slowly, 2.8e-2 rad off at 1 ms.
+
+    This step takes the plain ``exprb43`` step from the linearisation at its start; when ``σ/ε`` ends
+    in another regime (below, inside, above the layer) than the piece started in, it finds the
+    fraction ``θ`` of the step where ``σ/ε`` reaches the edge crossed (:data:`EDGE_ITERATIONS`
+    Illinois iterations on ``θ``, each a partial step from the same linearisation), steps there,
+    linearises again — with the layer's slope when the piece enters the layer, with the saturated
+    parts' slope 0 when it leaves (at the edge the plain linearisation could be either) — and repeats with the rest of the step, for up to
+    :data:`MAX_EDGES` edges (a run that flies through the layer in microseconds crosses two in one
+    step).  ``f`` must be an :class:`RHS` with ``switch_argument``, ``layer_linearize`` and
+    ``saturated_linearize`` (the rollout
+    of :func:`jaxmech.simulate` passes them for the ``sat`` law); for any other ``f`` it is :func:`exprb43`.
+    Cost: the plain step and ``σ/ε`` at its end (and at its start); per edge crossed, the partial
+    steps, one more linearisation and the rest of the step (a ``lax.while_loop``: under ``vmap``
+    its body runs for every lane while any lane has an edge to place).
     """
     arg = getattr(f, "switch_argument", None)
     layer_lin = getattr(f, "layer_linearize", None)
-    if arg is None or layer_lin is None:
+    flat_lin = getattr(f, "saturated_linearize", None)
+    if arg is None or layer_lin is None or flat_lin is None:
         return exprb43(f, t, x, dt)
     step_from = exprb43.from_linearization
     q, v = x
+    dtype = q.dtype
+    x_arg = arg(t, q, v)
+
+    def piece(state):
+        """Step from the piece's start over the rest of the step; the edge it crosses, if any."""
+        ta, xa, h, lin, r_a, s_a, n = state
+        end = step_from(f, lin, ta, xa, h)
+        r1 = _layer_regime(arg(ta + h, *end))
+        return end, r1
+
+    def cond(state):
+        return state[2] > 0
+
+    def body(state):
+        ta, xa, h, lin, r_a, s_a, n = state
+        end, r1 = piece(state)
+        crosses = (r1 != r_a) & (n < MAX_EDGES)
+        edge = jnp.where(r_a != 0, r_a, r1)
+
+        def g(u):  # σ/ε − edge at the end of the partial step of a fraction u of the rest
+            y = step_from(f, lin, ta, xa, u * h)
+            return arg(ta + u * h, *y) - edge
+
+        # Illinois on the fraction u ∈ [0, 1]: g at the start and at the plain end are of opposite signs
+        g0 = s_a - edge
+        g1 = arg(ta + h, *end) - edge
+
+        def illinois(_, c):
+            lo, glo, hi, ghi, side = c
+            den = jnp.where(ghi != glo, ghi - glo, 1.0)
+            u = jnp.clip(lo - glo * (hi - lo) / den, lo, hi)
+            gu = g(u)
+            left = jnp.sign(gu) == jnp.sign(glo)  # the root is in [u, hi]
+            lo, glo = jnp.where(left, u, lo), jnp.where(left, gu, jnp.where(side == 1, 0.5 * glo, glo))
+            hi, ghi = jnp.where(left, hi, u), jnp.where(left, jnp.where(side == -1, 0.5 * ghi, ghi), gu)
+            return lo, glo, hi, ghi, jnp.where(left, -1, 1)
+
+        def split(_):
+            lo, glo, hi, ghi, _ = jax.lax.fori_loop(
+                0, EDGE_ITERATIONS, illinois, (jnp.zeros((), dtype), g0, jnp.ones((), dtype), g1, 0))
+            den = jnp.where(ghi != glo, ghi - glo, 1.0)
+            theta = jnp.clip(lo - glo * (hi - lo) / den, lo, hi)
+            h1 = theta * h
+            ye = step_from(f, lin, ta, xa, h1)
+            te = ta + h1
+            r_new = jnp.where(r_a != 0, 0.0, r1).astype(dtype)  # entering the layer, or leaving it through r1
+            lin_e = jax.lax.cond(r_new == 0, lambda y: layer_lin(te, *y), lambda y: flat_lin(te, *y), ye)
+            return te, ye, h - h1, lin_e, r_new, edge.astype(dtype), n + 1
+
+        def done(_):
+            return ta + h, end, jnp.zeros_like(h), lin, r1, s_a, n
+
+        return jax.lax.cond(crosses, split, done, None)
+
     lin = linearize(f, t, q, v)
-    plain = step_from(f, lin, t, x, dt)
-    x0, x1 = arg(t, q, v), arg(t + dt, *plain)
-    r0, r1 = _layer_regime(x0), _layer_regime(x1)
-    crosses = r0 != r1
-
-    def split(_):
-        edge = jnp.where(r0 != 0, r0, r1)  # the edge σ/ε leaves its starting regime through
-        gap = jnp.where(crosses, x0 - x1, 1.0)  # ≠ 0 on a crossing (a safe divisor in the unselected branch)
-        theta = jnp.clip((x0 - edge) / gap, 0.0, 1.0)
-        h1 = theta * dt
-        xa = step_from(f, lin, t, x, h1)
-        ta = t + h1
-        lin_a = jax.lax.cond(r0 != 0, lambda s: layer_lin(ta, *s), lambda s: linearize(f, ta, *s), xa)
-        return step_from(f, lin_a, ta, xa, dt - h1)
-
-    return jax.lax.cond(crosses, split, lambda _: plain, None)
+    init = (jnp.asarray(t, dtype), (q, v), jnp.asarray(dt, dtype), lin, _layer_regime(x_arg), x_arg,
+            jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(cond, body, init)[1]
 
 
 # ---------------------------------------------------------------------------------------

@@ -142,8 +142,10 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
         kink = {}
         if integrator in integrators.SPLIT_AT_LAYER and system.switching == "sat":  # σ/ε locates the layer's edges
             arg, layer_lin = maybe_fused(switch_argument), maybe_fused(stability.layer_linearization)
+            flat_lin = maybe_fused(stability.saturated_linearization)
             kink = dict(switch_argument=lambda t_, q_, qd_: arg(system, t_, q_, qd_),
-                        layer_linearize=lambda t_, q_, qd_: layer_lin(system, t_, q_, qd_))
+                        layer_linearize=lambda t_, q_, qd_: layer_lin(system, t_, q_, qd_),
+                        saturated_linearize=lambda t_, q_, qd_: flat_lin(system, t_, q_, qd_))
         f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_), **kink)
     check_step = step_check and integrator not in integrators.IMPLICIT  # those are stable on every decaying mode
     no_check = stability.no_check(q0)
