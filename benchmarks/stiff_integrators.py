@@ -14,6 +14,15 @@ The runs use the closed-loop right-hand side of ``jaxmech.simulate``
 one compilation per (case, integrator) serves every dt.
 
 Writes ``benchmarks/results/stiff_integrators.json``.
+
+``--table`` instead measures what a run costs through :func:`jaxmech.simulate` (the rollout the tools use, its
+step check on): for each of the paper's cases (``jaxmech.paper.CASES``: nominal plant, the paper's move, 2 s,
+saved every 1 ms) and each integrator and step, the largest error of θ and of λ against RK4 at a fine step,
+the change of peak |τ| (as the reproduce report samples it, every 5 ms), the run's status, the CPU time of
+one run after compilation (``time.process_time``, best of ``--repeats``, all rows of a case in one process,
+one after another) and the speedup against RK4 at the case's converged step (``jaxmech.paper`` before this
+benchmark's adoption: 2 µs for the quick-return, 0.1 ms for the toggle); writes
+``benchmarks/results/stiff_table.json`` and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -173,14 +182,88 @@ def time_ratio(case, methods, batch, steps=400, repeats=7):
             for m in methods}
 
 
+TABLE = {  # case: (reference step, RK4's converged step, [(integrator, dt), ...])
+    "quick_return": (5e-7, 2e-6, [("rk4", 2e-6), ("rk4", 1e-6), ("exprb43", 1e-3), ("exprb43", 1e-4), ("exprb43", 1e-5),
+                                  ("rodas4", 1e-4), ("rodas4", 1e-5), ("exprb43_sat", 1e-3), ("exprb43_sat", 5e-4),
+                                  ("exprb43_sat", 2.5e-4), ("exprb43_sat", 1e-4), ("exprb43_sat", 1e-5)]),
+    "toggle": (1e-5, 1e-4, [("rk4", 1e-4), ("rk4", 2e-4), ("exprb43", 1e-3), ("rodas4", 1e-3), ("exprb43_sat", 1e-3),
+                            ("exprb43_sat", 5e-4), ("exprb43_sat", 2.5e-4)]),
+    "toggle_friction": (1e-5, 1e-4, [("rk4", 1e-4), ("rk4", 2e-4), ("exprb43", 1e-3), ("exprb43_sat", 1e-3),
+                                     ("exprb43_sat", 5e-4), ("exprb43_sat", 2e-4)]),
+}
+
+
+def table(cases, repeats, out):
+    """The accuracy and CPU time per run of each (integrator, dt) through ``jaxmech.simulate`` (see the module docstring)."""
+    from jaxmech import paper
+    from jaxmech.metrics import summary
+
+    by_key = {c.key: c for c in paper.CASES}
+    results = {"sample": SAMPLE, "t_final": paper.T_FINAL, "cases": {}}
+    lines = ["| case | integrator | dt [s] | max abs dθ [rad] | max abs dλ [N] | Δ peak abs τ [N·m] | status | CPU per run [s] | speedup vs RK4 at its converged step |",
+             "|---|---|---:|---:|---:|---:|---|---:|---:|"]
+    for key in cases:
+        case = by_key[key]
+        ref_dt, rk4_dt, rows = TABLE[key]
+        mech = jm.mechanism(case.mechanism)
+        loads = jm.Loads(coulomb=np.array([paper.TOGGLE_FRICTION, 0.0])) if case.friction else None
+
+        def run(integrator, dt, k):
+            tr = jm.simulate(mech, case.gains, paper.reference(mech), t_final=paper.T_FINAL, dt=dt, save_every=k,
+                             integrator=integrator, loads=loads)
+            tr.q.block_until_ready()
+            return tr
+
+        def sampled(integrator, dt):
+            return run(integrator, dt, round(SAMPLE / dt)), run(integrator, dt, round(paper.SAVE_DT / dt))
+
+        ref, ref_5ms = sampled("rk4", ref_dt)
+        peak_ref = float(summary(ref_5ms)["peak_torque"])
+        out_rows = []
+        for integrator, dt in rows:
+            tr, tr_5ms = sampled(integrator, dt)
+            k = round(SAMPLE / dt)
+            times = []
+            for _ in range(repeats):
+                t0 = time.process_time()
+                run(integrator, dt, k)
+                times.append(time.process_time() - t0)
+            row = {"integrator": integrator, "dt": dt, "status": tr.status_message(),
+                   "theta_err": float(np.abs(np.asarray(tr.q) - np.asarray(ref.q)).max()),
+                   "lambda_err": float(np.abs(np.asarray(tr.lam) - np.asarray(ref.lam)).max()),
+                   "peak_torque_change": float(summary(tr_5ms)["peak_torque"]) - peak_ref,
+                   "cpu_s": float(min(times))}
+            out_rows.append(row)
+            print(f"  {key} {integrator} dt={dt:g}: dθ {row['theta_err']:.2e} dλ {row['lambda_err']:.2e} "
+                  f"Δpeak τ {row['peak_torque_change']:.1e} cpu {row['cpu_s']:.4f} s ({row['status'][:40]})", flush=True)
+        base = next(r["cpu_s"] for r in out_rows if r["integrator"] == "rk4" and r["dt"] == rk4_dt)
+        for r in out_rows:
+            r["speedup_vs_rk4_converged"] = base / r["cpu_s"]
+            status = "ok" if r["status"] == "ok" else r["status"].split(" at ")[0]
+            lines.append(f"| {key} | {r['integrator']} | {r['dt']:g} | {r['theta_err']:.1e} | {r['lambda_err']:.1e} | "
+                         f"{r['peak_torque_change']:.1e} | {status} | {r['cpu_s']:.3g} | {r['speedup_vs_rk4_converged']:.3g} |")
+        results["cases"][key] = {"reference": f"rk4 at {ref_dt:g} s", "rk4_converged_dt": rk4_dt, "rows": out_rows}
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(results, indent=1))
+    print("\n".join(lines))
+    return results
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--table", action="store_true", help="accuracy and CPU time per run through jaxmech.simulate")
+    ap.add_argument("--table-cases", default=",".join(TABLE))
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--methods", default="rk4,exprb43,exprb32,rodas4,rodas3")
     ap.add_argument("--dts", default="1e-3,5e-4,2e-4")
     ap.add_argument("--batch", type=int, default=256, help="plants per timing batch (0: skip timing)")
     ap.add_argument("--out", default=str(HERE / "results" / "stiff_integrators.json"))
     args = ap.parse_args(argv)
+    if args.table:
+        out = args.out if args.out != str(HERE / "results" / "stiff_integrators.json") else str(HERE / "results" / "stiff_table.json")
+        table(args.table_cases.split(","), args.repeats, out)
+        return 0
     methods, dts = args.methods.split(","), [float(x) for x in args.dts.split(",")]
     results = {"gains": "Lambda=5, K=20, eps=0.05, alpha_bar=alpha=1", "t_final": T_FINAL, "sample": SAMPLE, "cases": {}}
     for case in args.cases.split(","):

@@ -40,10 +40,17 @@ T_FINAL = 2.0
 SAVE_DT = 0.005
 """Sample interval of saved trajectories and metrics [s]."""
 
-DT = {"slider_crank": 1e-3, "quick_return": 2e-6, "toggle": 1e-4}
-"""RK4 step of the reproduced figures [s], converged (``docs/parameters.md``: the error against a reference).
-The quick-return's boundary layer at ε = 0.05 has a mode of up to 1.35e6 1/s on its move: RK4 is stable
-there only below 2.06e-6 s (``jaxmech.stability``); at 1e-4 s it was 1.5e-3 rad off."""
+DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 1e-4}
+"""Step of the reproduced figures [s] with each mechanism's :data:`INTEGRATOR`, converged (``docs/parameters.md``:
+the error against a reference).  The quick-return's boundary layer at ε = 0.05 has a mode of up to 1.35e6 1/s
+on its move: RK4 is stable there only below 2.06e-6 s (``jaxmech.stability``; at 1e-4 s it was 1.5e-3 rad off),
+so the quick-return takes ``exprb43_sat`` at 1 ms (``docs/integrators.md``: θ within 7e-8 rad of RK4 at 0.5 µs
+over the 2 s, 8e-7 rad at the 0.25 ms of its dt/4 check; ``benchmarks/stiff_integrators.py --table``)."""
+
+INTEGRATOR = {"slider_crank": "rk4", "quick_return": "exprb43_sat", "toggle": "rk4"}
+"""Integrator of each mechanism's reproduced figures at :data:`DT`.  The toggle stays on RK4 at 0.1 ms: ``exprb43``
+holds 1.7e-7 rad at 1 ms on its nominal move, but its friction case needs 0.2 ms (8.4e-6 rad at 1 ms), where it
+costs about what RK4 at 0.1 ms does (``docs/integrators.md``)."""
 
 THIN_LAYER_DT = 2e-4
 """RK4 step of the thin-layer slider-crank case [s]: at ε = 0.005 its layer's mode (3.2e3 1/s) needs
@@ -52,8 +59,10 @@ dt ≤ 0.88 ms, so the mechanism's 1 ms is beyond RK4's stability limit (the ste
 
 ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 1e-6, "toggle": 2e-4}
 """RK4 step of the robustness and tuning runs [s]: one the step check accepts on every drawn plant.  The
-quick-return's heavier drawn plants (masses +20 %) have a layer mode of 1.39e6 1/s, beyond RK4 at its nominal
-2 µs (the check flags them), so its robustness runs take 1 µs."""
+quick-return's heavier drawn plants (masses +20 %) have a layer mode of 1.39e6 1/s, beyond RK4 at 2 µs (the
+check flags them), so its robustness runs take 1 µs.  ``exprb43_sat`` does not hold there: with the nominal
+controller such a plant flies through the whole layer (σ/ε from +1 to −1) in about 1 µs, and at 1 ms (0.1 ms)
+it is 1.1e-3 (8.4e-5) rad off RK4 at 1 µs (``docs/integrators.md``)."""
 
 MASS_SPREAD = 0.2
 """Relative spread of every body mass in the robustness study (uniform, ±20 %)."""
@@ -82,11 +91,16 @@ class Case:
     eps: float
     friction: bool = False
     step: float | None = None
-    """RK4 step [s] where the case needs a smaller one than its mechanism's :data:`DT`."""
+    """RK4 step [s] where the case needs a smaller one than its mechanism's :data:`DT` (with RK4)."""
 
     @property
     def dt(self) -> float:
         return DT[self.mechanism] if self.step is None else self.step
+
+    @property
+    def integrator(self) -> str:
+        """:data:`INTEGRATOR` of the mechanism, RK4 for a case with its own :attr:`step`."""
+        return INTEGRATOR[self.mechanism] if self.step is None else "rk4"
 
     @property
     def gains(self) -> Gains:
@@ -94,12 +108,12 @@ class Case:
 
     def run(self, refine: int = 1) -> tuple[Mechanism, Gains, Trajectory]:
         """The case at its step ``dt / refine`` (``refine > 1``: the check that its figures are converged), sampled
-        every :data:`SAVE_DT`."""
+        every :data:`SAVE_DT`, with its :attr:`integrator` (the check at ``dt / refine`` uses the same one)."""
         mech = mechanism(self.mechanism)
         loads = Loads(coulomb=np.array([TOGGLE_FRICTION, 0.0])) if self.friction else None
         dt = self.dt / refine
         traj = simulate(mech, self.gains, reference(mech), t_final=T_FINAL, dt=dt,
-                        save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads)
+                        save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads, integrator=self.integrator)
         return mech, self.gains, traj
 
 

@@ -190,8 +190,8 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
     tuned = tmp_path / "tuned"
     for name in ("slider_crank", "quick_return", "toggle"):  # gains as `jaxmech tune MECH --out tuned/MECH` writes them
         (tuned / name).mkdir(parents=True)
-        # ε/ᾱ = 0.083, wider than the paper's 0.05: with Λ = 5.5 the quick-return's layer stays resolved at its 2 µs
-        # (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
+        # ε/ᾱ = 0.083, wider than the paper's 0.05: with Λ = 5.5 the quick-return's robustness runs (RK4, 1 µs) stay
+        # resolved (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
         (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.1, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
     # two draws: the quick-return's robustness runs (1 µs) and their checks at dt/4 dominate this test.  In-process

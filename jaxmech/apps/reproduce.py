@@ -39,12 +39,13 @@ CHOICES = {
     "eps": f"ε = {paper.GAINS.eps:g} (units of s1ᵀLᵀY1, Eq. 25), the same for all three: thin enough that the switching "
            f"term acts over most of the transient, thick enough for a smooth τ.  A thinner layer ε = {paper.EPS_THIN:g} "
            "is shown for the slider-crank, where gravity is left uncompensated inside the layer.",
-    "dt": (f"RK4 at steps the step check accepts and that are converged (docs/parameters.md): "
+    "dt": (f"Steps the step check accepts and that are converged (docs/parameters.md, docs/integrators.md): RK4 at "
            f"{paper.DT['slider_crank'] * 1e3:g} ms for the slider-crank ({paper.THIN_LAYER_DT * 1e3:g} ms for its thin "
-           f"layer, whose mode at ε = {paper.EPS_THIN:g} is beyond RK4 at 1 ms), {paper.DT['toggle'] * 1e3:g} ms for the "
-           f"toggle (its sliding mode decays at ~4000 1/s) and {paper.DT['quick_return'] * 1e6:g} µs for the quick-return "
-           "(its boundary layer's mode reaches 1.35e6 1/s: RK4 is stable to 2.06 µs; there θ is within 3e-9 rad of the "
-           "closed loop, against 8e-4 rad at 0.1 ms)."),
+           f"layer, whose mode at ε = {paper.EPS_THIN:g} is beyond RK4 at 1 ms), RK4 at {paper.DT['toggle'] * 1e3:g} ms for "
+           f"the toggle (its sliding mode decays at ~4000 1/s) and {paper.INTEGRATOR['quick_return']} at "
+           f"{paper.DT['quick_return'] * 1e3:g} ms for the quick-return (its boundary layer's mode reaches 1.35e6 1/s: "
+           "RK4 is stable only to 2.06 µs; the exponential step, split where σ/ε crosses the layer's edge, is within "
+           "7e-8 rad of RK4 at 0.5 µs).  The robustness and tuning runs take RK4 at the steps of jaxmech.paper.ROBUST_DT."),
     "friction": f"Toggle friction case: Coulomb μ = {paper.TOGGLE_FRICTION:g} on slider B (the paper's F_B), with the "
                 "normal force taken from the guide reaction of the constraint solution; the controller does not know it.",
 }
@@ -204,7 +205,7 @@ def _report(claims, m, cases, elapsed) -> str:
         "",
         "## Cases",
         "",
-        "| case | mechanism | ε | dt [s] | friction | settle 2 % [s] | settle 5 % [s] | overshoot [%] | offset [rad] | final |λ−λ_d| [N] | peak |τ| [N·m] | status | at dt/4 |",
+        "| case | mechanism | ε | dt [s] (integrator) | friction | settle 2 % [s] | settle 5 % [s] | overshoot [%] | offset [rad] | final |λ−λ_d| [N] | peak |τ| [N·m] | status | at dt/4 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cases:
@@ -212,7 +213,7 @@ def _report(claims, m, cases, elapsed) -> str:
         s2 = r["settling_time_2pct"]
         s5 = r["settling_time_5pct"]
         lines.append(
-            f"| {c.key} | {c.mechanism} | {c.eps:g} | {c.dt:g} | {'μ = 0.3 on B' if c.friction else '—'} | "
+            f"| {c.key} | {c.mechanism} | {c.eps:g} | {c.dt:g} ({c.integrator}) | {'μ = 0.3 on B' if c.friction else '—'} | "
             f"{'never' if not np.isfinite(s2) else f'{s2:.3f}'} | {'never' if not np.isfinite(s5) else f'{s5:.3f}'} | "
             f"{100 * r['overshoot']:.3f} | {r['steady_state_error']:.2e} | {r['force_error_final']:.3g} | "
             f"{r['peak_torque']:.4g} | {r['status']} | {_check_cell(r['step_check'])} |"
@@ -307,7 +308,8 @@ def _tuned_section(runs, cases, draws, tune_steps, tuned_dir, progress) -> dict:
         case = next(c for c in CASES if c.key == name)
         # tuned gains may need a finer step than the paper's: the one at which their figures are converged
         traj, check = convergence.converged_simulation(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
-                                                       save_every=save_stride(T_FINAL, case.dt, SAVE_DT))
+                                                       save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
+                                                       integrator=case.integrator)
         row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
                "paper_step_check": cases[name]["step_check"],
                "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
@@ -373,7 +375,7 @@ def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = 8, tun
     runs, m = {}, {}
     for i, case in enumerate(CASES, 1):
         t0 = time.perf_counter()
-        progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s, {T_FINAL:g} s ...")
+        progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s ({case.integrator}), {T_FINAL:g} s ...")
         mech, gains, traj = case.run()
         runs[case.key] = (mech, gains, traj)
         s = metrics.summary(traj)

@@ -1,0 +1,63 @@
+"""exprb43_sat: the exponential step split at the edges of sat's boundary layer (issue 12 item 4).
+
+On the quick-return's paper move against RK4 at a step that resolves its 1.35e6 1/s layer mode, and without
+the layer's information (a plain right-hand side) identical to exprb43.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxmech as jm
+from jaxmech import integrators, paper
+
+G, EPS = 10.0, 1e-4  # v̇ = F0 − G sat(v/ε): the layer's mode is G/ε = 1e5 1/s, 100/dt at dt = 1 ms
+DT, T = 1e-3, 0.03
+
+
+def _toy(F0):
+    def acc(t, q, v, slope):
+        x = v / EPS
+        sat = jnp.clip(x, -1.0, 1.0)
+        if slope == "layer":
+            sat = sat + (x - jax.lax.stop_gradient(x))
+        elif slope == "flat":
+            sat = jax.lax.stop_gradient(sat)
+        return F0 - G * sat
+
+    def lin(slope):
+        return lambda t, q, v: integrators.jacobian(lambda a, b, c: acc(a, b, c, slope), t, q, v)
+
+    f = lambda t, q, v: acc(t, q, v, None)  # noqa: E731
+    split = integrators.RHS(f, lin(None), switch_argument=lambda t, q, v: v[0] / EPS, layer_linearize=lin("layer"),
+                            saturated_linearize=lin("flat"))
+    return split, integrators.RHS(f, lin(None))
+
+
+def _run(step, f, v0):
+    def body(x, k):
+        x = step(f, k * DT, x, DT)
+        return x, (x[0][0], x[1][0])
+
+    _, (q, v) = jax.jit(lambda: jax.lax.scan(body, (jnp.zeros(1), jnp.full(1, v0)), jnp.arange(round(T / DT), dtype=float)))()
+    return np.stack([np.asarray(q), np.asarray(v)], axis=1)
+
+
+def test_without_switch_argument_it_is_exprb43():
+    _, plain = _toy(0.0)
+    a = _run(integrators.exprb43_sat, plain, 0.0123456)
+    b = _run(integrators.exprb43, plain, 0.0123456)
+    assert np.array_equal(a, b)
+
+
+def test_quick_return_at_1ms_against_rk4_at_1us():
+    """The paper's quick-return move through the layer's entry at t = 0.38 s: exprb43_sat at 1 ms (the paper's
+    DT) within 1e-6 rad of RK4 at 1 µs; the plain exponential step is off by more than 1e-3 rad."""
+    mech = jm.mechanism("quick_return")
+    ref = paper.reference(mech)
+    run = lambda integrator, dt: np.asarray(jm.simulate(mech, paper.GAINS, ref, t_final=0.6, dt=dt,  # noqa: E731
+                                                        save_every=round(5e-3 / dt), integrator=integrator).q[:, 0])
+    truth = run("rk4", 1e-6)
+    assert paper.INTEGRATOR["quick_return"] == "exprb43_sat" and paper.DT["quick_return"] == 1e-3
+    assert np.abs(run("exprb43_sat", paper.DT["quick_return"]) - truth).max() < 1e-6
+    assert np.abs(run("exprb43", 1e-3) - truth).max() > 1e-3
