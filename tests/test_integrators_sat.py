@@ -61,3 +61,18 @@ def test_quick_return_at_1ms_against_rk4_at_1us():
     assert paper.INTEGRATOR["quick_return"] == "exprb43_sat" and paper.DT["quick_return"] == 1e-3
     assert np.abs(run("exprb43_sat", paper.DT["quick_return"]) - truth).max() < 1e-6
     assert np.abs(run("exprb43", 1e-3) - truth).max() > 1e-3
+
+
+def test_dt4_check_accepts_the_split_step_and_catches_the_plain_one():
+    """The implicit methods are never flagged by the step check; the figures' check at dt/4 is what guards a too
+    long step with them: the quick-return at 1 ms with plain exprb43 (2.8e-2 rad off) is NOT converged, with
+    exprb43_sat it is (the reproduced case's check)."""
+    from jaxmech import convergence
+
+    mech = jm.mechanism("quick_return")
+    check = lambda integrator: convergence.converged_simulation(  # noqa: E731
+        mech, paper.GAINS, paper.reference(mech), t_final=paper.T_FINAL, dt=1e-3, save_every=5, levels=0,
+        integrator=integrator)[1]
+    assert check("exprb43_sat").converged
+    plain = check("exprb43")
+    assert not plain.converged and "steady_state_error" in plain.failing

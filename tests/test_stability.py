@@ -63,7 +63,7 @@ def test_monte_carlo_near_the_limit_flags_exactly_the_wrong_runs():
 def test_stability_functions_and_limits():
     """R(z) of each registered method against its one-step matrix on ẏ = λy (as q̈ = λ q̇), and the real-axis limits."""
     amplification = jax.jit(integrators.amplification, static_argnums=0)  # one compilation per method, not op by op
-    for name in ("euler", "heun", "rk4", "ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43"):
+    for name in ("euler", "heun", "rk4", "ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43", "exprb43_sat"):
         for z in (-0.5, -2.0, -2.7, -10.0):
             M = amplification(name, jnp.zeros((1, 1)), jnp.full((1, 1), z), 1.0)
             assert abs(float(M[1, 1]) - float(np.real(integrators.STABILITY[name](z)))) < 1e-12 * max(1.0, abs(float(M[1, 1])))
