@@ -127,7 +127,9 @@ def check_assembly(mech: Mechanism, q) -> None:
     independent = mech.geometry.coordinates[mech.m:]
     if qa.shape != (mech.dof,):
         raise ValueError(f"{mech.name}: q={q} must have {mech.dof} entr{'y' if mech.dof == 1 else 'ies'} {independent}")
-    if bool(_cannot_assemble(mech, qa)):
+    with jax.ensure_compile_time_eval():  # concrete inputs: a value also inside a caller's jit trace
+        cannot = bool(_cannot_assemble(mech, qa))
+    if cannot:
         at = ", ".join(f"{c}={float(v)}" for c, v in zip(independent, qa))
         raise ValueError(f"{mech.name}: cannot assemble at {at} rad with these lengths")
 

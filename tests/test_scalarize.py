@@ -82,3 +82,39 @@ def test_control_flow_constant_folding_and_fallback():
         return x[idx] * 2.0
 
     np.testing.assert_array_equal(jax.jit(scalarize(gathers))(x, 1), gathers(x, 1))
+
+
+def test_derivatives_of_the_scalar_program():
+    """Derivatives of a scalarised function against JAX on the function itself: forward and reverse mode, a batch
+    of tangents, inputs without a tangent, integer outputs, a second derivative."""
+    def f(x, y, k):
+        s = jnp.sin(x) * y + jnp.cos(x) ** 2 / (1.0 + y ** 2)
+        return jnp.atan2(s, y), jnp.sqrt(1.0 + x * x) * k, (k > 1) & (x > 0.0)
+
+    fused = scalarize(f)
+    x, y, k = jnp.array([0.3, -1.1]), jnp.array([1.5, 2.0]), jnp.array(3)
+
+    def loss(g, x_, y_):
+        a, b, flag = g(x_, y_, k)
+        return jnp.sum(a * b) + jnp.sum(jnp.where(flag, a, 0.0))
+
+    for transform in (jax.grad, jax.jacfwd, jax.hessian):
+        np.testing.assert_allclose(jax.jit(transform(lambda x_: loss(fused, x_, y)))(x),
+                                   transform(lambda x_: loss(f, x_, y))(x), rtol=1e-13, atol=1e-14)
+    both = jax.jit(jax.grad(lambda x_, y_: loss(fused, x_, y_), argnums=(0, 1)))(x, y)
+    for got, want in zip(both, jax.grad(lambda x_, y_: loss(f, x_, y_), argnums=(0, 1))(x, y)):
+        np.testing.assert_allclose(got, want, rtol=1e-13)
+    xs = jnp.stack([x, x + 0.5, -x])
+    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(lambda x_: loss(fused, x_, y))))(xs),
+                               jax.vmap(jax.grad(lambda x_: loss(f, x_, y)))(xs), rtol=1e-13)
+    _, tangents = jax.jit(lambda x_: jax.jvp(lambda v: fused(v, y, k), (x_,), (jnp.ones(2),)))(x)
+    assert tangents[2].dtype == jax.dtypes.float0  # the flag's tangent
+
+
+def test_simulate_under_jit_with_a_concrete_plant():
+    """Only the gains traced: the assembly check at the concrete q0 runs at trace time instead of failing."""
+    mech = jm.mechanism("slider_crank")
+    ref = jm.setpoint(mech.geometry.q_target, 15.0)
+    run = jax.jit(lambda g: jm.simulate(mech, g, ref, mech.geometry.q0, [0.0], 0.2, 1e-3).q[-1, 0])
+    want = jm.simulate(mech, jm.Gains(5.0, 20.0, 0.05), ref, mech.geometry.q0, [0.0], 0.2, 1e-3).q[-1, 0]
+    np.testing.assert_allclose(run(jm.Gains(5.0, 20.0, 0.05)), want, rtol=1e-14)
