@@ -16,8 +16,10 @@ scan); :func:`safe_dt` the largest stable step at a failed state; :func:`path_ra
 :func:`suggested_dt` the step ``simulate(dt=None)`` takes, from the linearisation at states on the
 sliding surface along the move (inside the boundary layer, where the layer's rate is).
 
-For one degree of freedom everything is closed form in real arithmetic; more degrees of freedom
-use ``jnp.linalg.eigvals`` (CPU only), which no paper mechanism needs.
+For one degree of freedom everything is closed form in real arithmetic; two degrees of freedom
+(``J`` is ``4 × 4``) take the roots of its characteristic polynomial (:mod:`jaxmech.eigen`: no LAPACK
+call inside the rollout, whose batched CPU kernel can deadlock a sharded run); more use
+``jnp.linalg.eigvals`` (CPU only), which no mechanism of the project needs.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import integrators
+from . import eigen, integrators
 from .closed_loop import ClosedLoop, acceleration
 from .control import LAYER_SWITCHING, as_matrix
 from .reference import evaluate
@@ -67,7 +69,10 @@ def eigenvalues(Fq, Fv):
         im = jnp.stack([jnp.where(real, 0.0, root), jnp.where(real, 0.0, -root)])
         return re, im
     lin = integrators.Linearization(jnp.zeros((k,), Fq.dtype), Fq, Fv, jnp.zeros((k,), Fq.dtype))
-    mu = jnp.linalg.eigvals(integrators.first_order_jacobian(lin))
+    J = integrators.first_order_jacobian(lin)
+    if k == 2:
+        return eigen.eigvals4(J)
+    mu = jnp.linalg.eigvals(J)
     return jnp.real(mu), jnp.imag(mu)
 
 
@@ -104,7 +109,12 @@ def growth(integrator: str, Fq, Fv, dt) -> jax.Array:
         amp = _abs_polynomial(_POLYNOMIALS[integrator], dt * re, dt * im)
         return jnp.max(jnp.where(re < 0, amp, 0.0))
     M = integrators.amplification(integrator, Fq, Fv, dt)
-    rho = _spectral_radius_2x2(M) if M.shape[0] == 2 else jnp.max(jnp.abs(jnp.linalg.eigvals(M)))
+    if M.shape[0] == 2:
+        rho = _spectral_radius_2x2(M)
+    elif M.shape[0] == 4:
+        rho = jnp.max(jnp.hypot(*eigen.eigvals4(M)))
+    else:
+        rho = jnp.max(jnp.abs(jnp.linalg.eigvals(M)))
     return jnp.where(jnp.any(re < 0), rho / jnp.exp(jnp.maximum(dt * jnp.max(re), 0.0)), 0.0)
 
 
