@@ -6,8 +6,8 @@ another seed (default 1), so the two batches are independent samples of the same
 validation plants, at a step whose figures are converged: the whole study is re-run at a
 quarter of its step and every plant's figures must agree (:mod:`jaxmech.convergence`; where
 they do not, the quarter step becomes the study's step).  :func:`compare` reports the p95 of
-the settling time (2 % band around ``θ_d``, and around the final value) and of the peak
-``|τ|`` at the step used and at its quarter side by side, with the change against the first
+the settling time (2 % band around ``θ_d``, and around the final value), of the peak
+``|τ|`` and of the force error (rms and final ``‖λ − λ_d‖``) at the step used and at its quarter side by side, with the change against the first
 set (the paper's gains).
 """
 
@@ -18,7 +18,8 @@ import numpy as np
 import jaxmech as jm
 
 KEYS = {"settling_time_2pct": "settling 2 % of θ_d [s]", "settling_time_2pct_final": "settling 2 % of final [s]",
-        "peak_torque": "peak |τ| [N·m]", "overshoot": "overshoot [-]"}
+        "peak_torque": "peak |τ| [N·m]", "overshoot": "overshoot [-]", "force_error_rms": "rms ‖λ − λ_d‖ [N]",
+        "force_error_final": "final ‖λ − λ_d‖ [N]"}
 
 
 def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0, dt=None, levels=2) -> dict:

@@ -310,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--cvar-alpha", type=float, default=0.2, help="CVaR level: the worst fraction averaged (default 0.2)")
     tu.add_argument("--mode", choices=["auto", "forward", "reverse"], default="auto",
                     help="gradient mode: forward (jacfwd) for few gains, reverse with checkpointing for many (default auto)")
+    tu.add_argument("--lambda-d", type=_floats, default=paper.LAMBDA_D,
+                    help=f"λ_d [N] of the set-point (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     tu.add_argument("--t-final", type=float, default=paper.T_FINAL, help=f"horizon [s] (default {paper.T_FINAL:g})")
     tu.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: as for simulate)")
     tu.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
@@ -700,12 +702,14 @@ def _cmd_tune(args) -> int:
     from ..convergence import converged_simulation
     from ..io import write_json
     from ..mechanisms import mechanism
+    from ..reference import setpoint
     from .plotting import heldout_figure, loss_figure, panel_figure
     from .progress import print_tuning_step
 
     mech = mechanism(args.mechanism)
     geo = mech.geometry
-    ref = paper.reference(mech)
+    _check_lambda_d(args.lambda_d, mech)
+    ref = setpoint(geo.q_target, args.lambda_d)  # paper.reference(mech) at the default λ_d
     default_names = "Lambda,K,eps,alpha_bar" if args.robust else "Lambda,K,eps"
     names = tuple(n.strip() for n in (args.tune or default_names).split(",") if n.strip())
     spread = paper.robustness_spread(mech) if args.robust else None
@@ -766,7 +770,8 @@ def _cmd_tune(args) -> int:
                                                      "after": after_check.as_dict()}})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
                  [("paper gains", before), ("tuned", after)],
-                 {"theta": geo.q_target[0], "lam": paper.LAMBDA_D} if geo.dof == 1 else {"lam": paper.LAMBDA_D})
+                 {"theta": geo.q_target[0], **({"lam": args.lambda_d} if np.ndim(args.lambda_d) == 0 else {})}
+                 if geo.dof == 1 else ({"lam": args.lambda_d} if np.ndim(args.lambda_d) == 0 else {}))
     loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
     move = f", move_time={float(result.reference.duration):.4g} s" if result.reference.kind != ref.kind else ""
@@ -789,7 +794,9 @@ def _cmd_tune(args) -> int:
                 if row.get(f"change_{k}") is not None) + ")"
             print(f"held-out {label}: p95 settling {row['p95_settling_time_2pct']:.3f} s (θ_d band), "
                   f"{row['p95_settling_time_2pct_final']:.3f} s (final-value band), p95 peak |τ| "
-                  f"{row['p95_peak_torque']:.4g} N·m{change}; dt = {row['dt']:g} s")
+                  f"{row['p95_peak_torque']:.4g} N·m, p95 force error {row['p95_force_error_rms']:.4g} N rms "
+                  f"({row['p95_force_error_final']:.3g} N final){change}; {row['failed']} of {row['ok'] + row['failed']} "
+                  f"plants failed; dt = {row['dt']:g} s")
             fine = row["p95_at_refined_dt"]
             print(f"  at dt = {row['refined_dt']:g} s: p95 settling {fine['settling_time_2pct']:.3f} s (θ_d band), "
                   f"{fine['settling_time_2pct_final']:.3f} s (final-value band), p95 peak |τ| {fine['peak_torque']:.4g} N·m; "
