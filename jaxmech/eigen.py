@@ -56,8 +56,13 @@ def charpoly4(M) -> jax.Array:
     return jnp.stack([det, -e3, e2, -trace])
 
 
+@jax.custom_jvp
 def polynomial_roots(coeffs) -> jax.Array:
-    """The complex roots of the monic ``z^N + c_{N−1} z^{N−1} + … + c0``, ``coeffs = (c0, …, c_{N−1})`` (real)."""
+    """The complex roots of the monic ``z^N + c_{N−1} z^{N−1} + … + c0``, ``coeffs = (c0, …, c_{N−1})`` (real).
+
+    Differentiable in both modes: the derivative of a simple root is ``dz = −(Σ_k dc_k z^k) / p′(z)`` (the
+    implicit function theorem, not the iteration); it is set to 0 at a multiple root, where it does not exist.
+    """
     coeffs = jnp.asarray(coeffs)
     n = coeffs.shape[0]
     real = coeffs.dtype
@@ -96,6 +101,19 @@ def polynomial_roots(coeffs) -> jax.Array:
 
     w, _, _ = jax.lax.while_loop(going, step, (w0, jnp.asarray(jnp.inf, real), jnp.asarray(0, jnp.int32)))
     return s * w
+
+
+@polynomial_roots.defjvp
+def _polynomial_roots_jvp(primals, tangents):
+    (coeffs,), (dcoeffs,) = primals, tangents
+    z = polynomial_roots(coeffs)
+    n = coeffs.shape[0]
+    powers = z[:, None] ** jnp.arange(n)  # z_i^k, k = 0 … N−1
+    slope = n * z ** (n - 1) + powers[:, : n - 1] @ (jnp.arange(1, n) * coeffs[1:])  # p′(z_i)
+    scale = jnp.max(jnp.abs(z))
+    simple = jnp.abs(slope) > 1e-12 * jnp.maximum(scale, 1e-300) ** (n - 1)
+    dz = -(powers @ dcoeffs.astype(z.dtype)) / jnp.where(simple, slope, 1.0)
+    return z, jnp.where(simple, dz, 0.0)
 
 
 def eigvals4(M):

@@ -76,6 +76,21 @@ def test_eigvals4_zero_and_diagonal():
     assert _match(_eig(np.diag(d)[None])[0], d) < 1e-14
 
 
+def test_eigvals4_derivatives_forward_and_reverse_against_central_differences(rng):
+    """The custom JVP (implicit function theorem at each simple root) in both modes, against central differences."""
+    M = jnp.asarray(rng.normal(size=(4, 4)))
+    f = lambda M: jnp.sum(jnp.hypot(*eigen.eigvals4(M)) ** 2 + eigen.eigvals4(M)[0])  # noqa: E731
+    reverse, forward = jax.grad(f)(M), jax.jacfwd(f)(M)
+    h, fd = 1e-6, np.zeros((4, 4))
+    for i in range(4):
+        for j in range(4):
+            E = np.zeros((4, 4))
+            E[i, j] = h
+            fd[i, j] = (f(M + E) - f(M - E)) / (2 * h)
+    assert np.abs(np.asarray(reverse) - fd).max() < 1e-7 * np.abs(fd).max()
+    np.testing.assert_allclose(forward, reverse, rtol=1e-12, atol=1e-14)
+
+
 def test_two_dof_step_check_has_no_lapack_call():
     """The cause of the hang: the step check of a two-DOF rollout lowered to LAPACK's geev, whose batched CPU kernel
     blocks on XLA's intra-op pool.  The compiled five-bar rollout must call no LAPACK kernel."""
