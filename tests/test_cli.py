@@ -50,6 +50,7 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["simulate", "five_bar", "--q0", "1.0"], "five_bar has 2 independent coordinate(s)"),
         (["simulate", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
         (["montecarlo", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
+        (["tune", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
         (["simulate", "five_bar", "--Lambda", "1,2;3"], "is not a square matrix 'a,b;c,d'"),
         (["simulate", "five_bar", "--Lambda", "1,2;2,1"], "gain Lambda=[[1.0, 2.0], [2.0, 1.0]] has eigenvalues"),
         (["montecarlo", "slider_crank", "--n", "0"], "--n=0 must be >= 1"),
