@@ -8,7 +8,7 @@ their ratios hold on a shared, noisy machine even where the absolute rates do no
 CPU devices are configured at start-up; "1 device" runs on the first alone.
 
 Sections (``--only``): ``closed_form`` (jaxmech against the same closed loop written by hand in
-JAX, numpy and scipy), ``mechanisms`` (the three paper mechanisms side by side), ``single``
+JAX, numpy and scipy), ``mechanisms`` (the three paper mechanisms and the five-bar side by side), ``single``
 (one interactive run), ``opcount`` (scalar operations per right-hand side), ``stiff`` (the
 stiff mechanisms at 1 ms), ``gradient``, ``memory``, ``montecarlo``, ``compile``, ``horizon``,
 ``end_to_end`` (whole CLI commands).
@@ -45,8 +45,21 @@ from jaxmech import paper  # noqa: E402
 simulation = sys.modules["jaxmech.simulate"]  # the module (``jm.simulate`` is the function)
 
 HERE = Path(__file__).resolve().parent
-VARIED = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB"}
+VARIED = {"slider_crank": "m2", "quick_return": "mC", "toggle": "mB", "five_bar": "mP"}
 """The mass each batch varies (±20 % across the batch)."""
+
+FIVE_BAR_GAINS = jm.Gains(Lambda=jnp.array([[6.0, 1.5], [-1.0, 5.0]]), K=jnp.array([[20.0, 4.0], [-3.0, 15.0]]))
+"""The five-bar's full 2 × 2 gains of the README's example (its set-point: ``FIVE_BAR_LAMBDA_D``)."""
+FIVE_BAR_LAMBDA_D = (5.0, -2.0)
+"""λ_d of the five-bar's set-point [N], the end-effector pin force (x, y)."""
+
+
+def bench_case(mech):
+    """``(gains, reference)`` of a mechanism's benchmark runs: the paper's for the paper mechanisms, the README's
+    full matrix gains and pin force for the five-bar."""
+    if mech.name == "five_bar":
+        return FIVE_BAR_GAINS, jm.setpoint(mech.geometry.q_target, jnp.asarray(FIVE_BAR_LAMBDA_D))
+    return paper.GAINS, paper.reference(mech)
 
 
 def timed(fn, repeats):
@@ -86,7 +99,7 @@ class Goals:
               f"{'met' if met else 'MISSED'}", flush=True)
 
 
-def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True, integrator=None):
+def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller=True, integrator=None, **simulate_options):
     """A jitted function of a batch of masses -> final θ, sharded over ``devices``; ``make(B)`` binds a batch.
 
     ``nominal_controller``: the controller keeps the nominal model (a robustness study);
@@ -94,14 +107,14 @@ def batch_runner(mech, steps, dt, devices, dtype=jnp.float64, nominal_controller
     the reference regressor, the multipliers and the force loop.
     """
     key = VARIED[mech.name]
-    ref = paper.reference(mech)
+    gains, ref = bench_case(mech)
     q0 = jnp.asarray(mech.geometry.q0, dtype)
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), paper.GAINS)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
     nominal = mech.with_params(**{k: jnp.asarray(v, dtype) for k, v in mech.params.items()})
-    options = {} if integrator is None else {"integrator": integrator}
+    options = {**({} if integrator is None else {"integrator": integrator}), **simulate_options}
 
     def one(m):
-        tr = jm.simulate(nominal.with_params(**{key: m}), gains, ref, q0, jnp.zeros(1, dtype), steps * dt, dt,
+        tr = jm.simulate(nominal.with_params(**{key: m}), gains, ref, q0, jnp.zeros(mech.dof, dtype), steps * dt, dt,
                          save_every=steps, controller=nominal if nominal_controller else None, **options)
         return tr.q[-1, 0]
 
@@ -190,22 +203,34 @@ def closed_form(args, rows, goals):
 
 
 def mechanisms(args, rows, goals):
-    """The three paper mechanisms side by side, B = 1,024 on 2 devices, the controller keeping the nominal model.
+    """The three paper mechanisms and the five-bar side by side, B = 1,024 on 2 devices, the controller keeping the
+    nominal model.
 
-    Each at the step its robustness runs use (``jaxmech.paper.ROBUST_DT``) with the default
+    Each paper mechanism at the step its robustness runs use (``jaxmech.paper.ROBUST_DT``), the five-bar (two DOF,
+    full 2 × 2 gains, :func:`bench_case`) at its suggested step (:func:`jaxmech.suggested_dt`), with the default
     integrator; the rate is per sample-step, so it measures the cost of one step of each model.
     """
     B, steps = (64 if args.quick else 1024), (50 if args.quick else 500)
-    fns = {}
-    for name in ("slider_crank", "quick_return", "toggle"):
+    fns, steps_of = {}, {}
+    # the five-bar also without the fused right-hand side and without the step check: where its time goes
+    cases = [(name, name, {}) for name in ("slider_crank", "quick_return", "toggle", "five_bar")]
+    cases += [("five_bar", "five_bar fuse=False", {"fuse": False}), ("five_bar", "five_bar step_check=False",
+                                                                     {"step_check": False})]
+    for name, key, options in cases:
         mech = jm.mechanism(name)
-        fns[name] = batch_runner(mech, steps, paper.ROBUST_DT[name], jax.devices())(B)
-        jax.block_until_ready(fns[name]())
+        if name in paper.ROBUST_DT:
+            steps_of[key] = paper.ROBUST_DT[name]
+        else:
+            gains, ref = bench_case(mech)
+            steps_of[key] = jm.suggested_dt(mech, gains=gains, reference=ref)
+        fns[key] = batch_runner(mech, steps, steps_of[key], jax.devices(), **options)(B)
+        jax.block_until_ready(fns[key]())
     times = interleaved(fns, 3)
-    for name, (med, lo, hi) in times.items():
-        rows.append({"bench": "mechanisms", "mechanism": name, "batch": B, "steps": steps, "dt": paper.ROBUST_DT[name],
+    for (name, key, options), (med, lo, hi) in zip(cases, times.values()):
+        variant = {"variant": f"{key.replace(name, name + f' dt={steps_of[key]:g},')}"} if options else {}
+        rows.append({"bench": "mechanisms", "mechanism": name, **variant, "batch": B, "steps": steps, "dt": steps_of[key],
                      "devices": 2, "median_s": med, "min_s": lo, "max_s": hi, "sample_steps_per_s": B * steps / med})
-        print(f"mechanisms {name:13s} B={B}: {B * steps / med / 1e6:8.3f} M sample-steps/s", flush=True)
+        print(f"mechanisms {key:26s} B={B}: {B * steps / med / 1e6:8.3f} M sample-steps/s", flush=True)
     for name in ("quick_return", "toggle"):
         goals.check(f"{name} / slider-crank rate, B={B}", times["slider_crank"][0] / times[name][0], 0.5)
 

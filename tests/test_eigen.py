@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +14,8 @@ import pytest
 import jaxmech as jm
 from jaxmech import eigen, stability
 from jaxmech.control import Gains
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _match(got, ref):
@@ -130,7 +133,7 @@ def test_sharded_five_bar_study_with_large_chunks_finishes(tmp_path):
     cmd = [sys.executable, "-m", "jaxmech", "montecarlo", "five_bar", "--n", "1000", "--t-final", "0.01",
            "--step-check", "0", "--lambda-d", "5,-2", "--devices", "2", "--out", str(out)]
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ})
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env={**os.environ})
     except subprocess.TimeoutExpired:
         pytest.fail("the sharded five-bar study did not finish within 300 s (the LAPACK deadlock is back?)")
     assert p.returncode == 0, p.stderr
