@@ -214,3 +214,21 @@ def test_matrix_entries_are_tunable_values():
         params.check(("Lambda", "Lambda_12"), None)
     with pytest.raises(ValueError, match="diagonal entry of Lambda needs a lower bound > 0, not -1.0"):
         params.check(("Lambda_11",), {"Lambda_11": (-1.0, 2.0)})
+
+
+def test_fused_and_unfused_closed_loop_agree():
+    """The default (fused: the right-hand side unrolled to scalar arithmetic, :mod:`jaxmech._scalarize`) and the
+    ``fuse=False`` rollouts of the five-bar under full matrix gains, a mismatched controller and the step check give
+    the same trajectory and signals to round-off (0.3 s, 600 RK4 steps, σ inside and outside the layer)."""
+    q0, q1 = np.array(MECH.geometry.q0), np.array(MECH.geometry.q_target)
+    plant, controller = MECH.with_params(**PLANT), MECH.with_params(**CONTROLLER)
+    gains = jm.Gains(Lambda=LAMBDA, K=K, eps=EPS, alpha_bar=ALPHA_BAR, alpha=ALPHA)
+    reference = jm.quintic(q0, q1, MOVE, lambda_d=LAMBDA_D)
+    runs = [jm.simulate(plant, gains, reference, q0, QD0, T_FINAL, DT, controller=controller, save_every=SAVE_EVERY,
+                        fuse=fuse) for fuse in (True, False)]
+    assert [r.status_message() for r in runs] == ["ok", "ok"]
+    for field in ("q", "qd", "tau", "lam", "lam_c", "s1", "U"):
+        a, b = (np.asarray(getattr(r, field)) for r in runs)
+        assert np.abs(b).max() > 1e-3, field  # not vacuous
+        assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max(), field  # measured: at most 1.1e-15 (λ_c)
+    assert np.abs(np.asarray(runs[0].q[-1]) - q0).min() > 0.5 * np.abs(q1 - q0).min()  # it moved
