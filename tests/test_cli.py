@@ -261,4 +261,6 @@ def test_robust_tune_validates_on_held_out_plants(tmp_path, capsys):
     assert set(held) == {"paper gains", "tuned"} and held["tuned"]["ok"] == 4
     assert json.loads((out / "history.json").read_text())["names"] == ["Lambda", "K", "eps", "alpha_bar"]
     assert (out / "heldout_envelope.png").stat().st_size > 10_000
-    assert "held-out tuned: p95 settling" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "held-out tuned: p95 settling" in printed and "p95 force error" in printed and "of 4 plants failed" in printed
+    assert held["tuned"]["p95_force_error_rms"] > 0 and held["paper gains"]["failed"] == 0
