@@ -50,6 +50,7 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["simulate", "five_bar", "--q0", "1.0"], "five_bar has 2 independent coordinate(s)"),
         (["simulate", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
         (["montecarlo", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
+        (["tune", "five_bar", "--lambda-d", "1,2,3"], "--lambda-d 1,2,3: five_bar has 2 constraint(s)"),
         (["simulate", "five_bar", "--Lambda", "1,2;3"], "is not a square matrix 'a,b;c,d'"),
         (["simulate", "five_bar", "--Lambda", "1,2;2,1"], "gain Lambda=[[1.0, 2.0], [2.0, 1.0]] has eigenvalues"),
         (["montecarlo", "slider_crank", "--n", "0"], "--n=0 must be >= 1"),
@@ -260,4 +261,6 @@ def test_robust_tune_validates_on_held_out_plants(tmp_path, capsys):
     assert set(held) == {"paper gains", "tuned"} and held["tuned"]["ok"] == 4
     assert json.loads((out / "history.json").read_text())["names"] == ["Lambda", "K", "eps", "alpha_bar"]
     assert (out / "heldout_envelope.png").stat().st_size > 10_000
-    assert "held-out tuned: p95 settling" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "held-out tuned: p95 settling" in printed and "p95 force error" in printed and "of 4 plants failed" in printed
+    assert held["tuned"]["p95_force_error_rms"] > 0 and held["paper gains"]["failed"] == 0
