@@ -502,6 +502,12 @@ def _layer_regime(x):
     return jnp.where(jnp.abs(x) < 1.0, jnp.zeros_like(x), jnp.sign(x))
 
 
+def _secant(lo, glo, hi, ghi):
+    """The root of the secant through ``(lo, glo)`` and ``(hi, ghi)``, kept within ``[lo, hi]``."""
+    den = jnp.where(ghi != glo, ghi - glo, 1.0)
+    return jnp.clip(lo - glo * (hi - lo) / den, lo, hi)
+
+
 MAX_EDGES = 4
 """Edges of ``sat``'s layer :func:`exprb43_sat` locates in one step (the last piece goes on from there)."""
 
@@ -543,19 +549,14 @@ def exprb43_sat(f, t, x, dt):
     dtype = q.dtype
     x_arg = arg(t, q, v)
 
-    def piece(state):
-        """Step from the piece's start over the rest of the step; the edge it crosses, if any."""
-        ta, xa, h, lin, r_a, s_a, n = state
-        end = step_from(f, lin, ta, xa, h)
-        r1 = _layer_regime(arg(ta + h, *end))
-        return end, r1
-
     def cond(state):
         return state[2] > 0
 
     def body(state):
         ta, xa, h, lin, r_a, s_a, n = state
-        end, r1 = piece(state)
+        end = step_from(f, lin, ta, xa, h)  # the plain step over the rest of the step
+        s_end = arg(ta + h, *end)
+        r1 = _layer_regime(s_end)
         crosses = (r1 != r_a) & (n < MAX_EDGES)
         edge = jnp.where(r_a != 0, r_a, r1)
 
@@ -565,12 +566,11 @@ def exprb43_sat(f, t, x, dt):
 
         # Illinois on the fraction u ∈ [0, 1]: g at the start and at the plain end are of opposite signs
         g0 = s_a - edge
-        g1 = arg(ta + h, *end) - edge
+        g1 = s_end - edge
 
         def illinois(_, c):
             lo, glo, hi, ghi, side = c
-            den = jnp.where(ghi != glo, ghi - glo, 1.0)
-            u = jnp.clip(lo - glo * (hi - lo) / den, lo, hi)
+            u = _secant(lo, glo, hi, ghi)
             gu = g(u)
             left = jnp.sign(gu) == jnp.sign(glo)  # the root is in [u, hi]
             lo, glo = jnp.where(left, u, lo), jnp.where(left, gu, jnp.where(side == 1, 0.5 * glo, glo))
@@ -580,9 +580,7 @@ def exprb43_sat(f, t, x, dt):
         def split(_):
             lo, glo, hi, ghi, _ = jax.lax.fori_loop(
                 0, EDGE_ITERATIONS, illinois, (jnp.zeros((), dtype), g0, jnp.ones((), dtype), g1, 0))
-            den = jnp.where(ghi != glo, ghi - glo, 1.0)
-            theta = jnp.clip(lo - glo * (hi - lo) / den, lo, hi)
-            h1 = theta * h
+            h1 = _secant(lo, glo, hi, ghi) * h
             ye = step_from(f, lin, ta, xa, h1)
             te = ta + h1
             r_new = jnp.where(r_a != 0, 0.0, r1).astype(dtype)  # entering the layer, or leaving it through r1

@@ -770,8 +770,8 @@ def _cmd_tune(args) -> int:
                                                      "after": after_check.as_dict()}})
     panel_figure(out / "tuned.png", f"{mech.name}: paper gains against tuned", ["theta", "tau", "s1", "lam"],
                  [("paper gains", before), ("tuned", after)],
-                 {"theta": geo.q_target[0], **({"lam": args.lambda_d} if np.ndim(args.lambda_d) == 0 else {})}
-                 if geo.dof == 1 else ({"lam": args.lambda_d} if np.ndim(args.lambda_d) == 0 else {}))
+                 {**({"theta": geo.q_target[0]} if geo.dof == 1 else {}),
+                  **({"lam": args.lambda_d} if np.ndim(args.lambda_d) == 0 else {})})
     loss_figure(out / "loss.png", result.history, f"{mech.name}: training loss ({args.objective})")
     b, a = metrics.summary(before), metrics.summary(after)
     move = f", move_time={float(result.reference.duration):.4g} s" if result.reference.kind != ref.kind else ""
