@@ -11,27 +11,16 @@ import numpy as np
 import jaxmech as jm
 from jaxmech import integrators, paper
 
-G, EPS = 10.0, 1e-4  # v̇ = F0 − G sat(v/ε): the layer's mode is G/ε = 1e5 1/s, 100/dt at dt = 1 ms
+G, EPS = 10.0, 1e-4  # v̇ = −G sat(v/ε): the layer's mode is G/ε = 1e5 1/s, 100/dt at dt = 1 ms
 DT, T = 1e-3, 0.03
 
 
-def _toy(F0):
-    def acc(t, q, v, slope):
-        x = v / EPS
-        sat = jnp.clip(x, -1.0, 1.0)
-        if slope == "layer":
-            sat = sat + (x - jax.lax.stop_gradient(x))
-        elif slope == "flat":
-            sat = jax.lax.stop_gradient(sat)
-        return F0 - G * sat
+def _toy():
+    """A plain right-hand side (no σ/ε, no layer linearisations) with sat's kinks."""
+    def f(t, q, v):
+        return -G * jnp.clip(v / EPS, -1.0, 1.0)
 
-    def lin(slope):
-        return lambda t, q, v: integrators.jacobian(lambda a, b, c: acc(a, b, c, slope), t, q, v)
-
-    f = lambda t, q, v: acc(t, q, v, None)  # noqa: E731
-    split = integrators.RHS(f, lin(None), switch_argument=lambda t, q, v: v[0] / EPS, layer_linearize=lin("layer"),
-                            saturated_linearize=lin("flat"))
-    return split, integrators.RHS(f, lin(None))
+    return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v))
 
 
 def _run(step, f, v0):
@@ -44,7 +33,7 @@ def _run(step, f, v0):
 
 
 def test_without_switch_argument_it_is_exprb43():
-    _, plain = _toy(0.0)
+    plain = _toy()
     a = _run(integrators.exprb43_sat, plain, 0.0123456)
     b = _run(integrators.exprb43, plain, 0.0123456)
     assert np.array_equal(a, b)
