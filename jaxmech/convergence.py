@@ -160,7 +160,9 @@ def converged_simulation(plant, gains, reference, q0=None, qd0=None, t_final: fl
     A refined run longer than :data:`jaxmech.MAX_STEPS` steps is not tried (the check then fails with
     ``failing = ("refined run beyond MAX_STEPS",)``).  ``options`` are :func:`jaxmech.simulate`'s keyword arguments.
     """
-    run = lambda h, k: simulate(plant, gains, reference, q0, qd0, t_final, h, save_every=k, **options)  # noqa: E731
+    # the runs at dt and dt/4 have the same samples: one compilation serves them (save_every traced)
+    run = lambda h, k: simulate(plant, gains, reference, q0, qd0, t_final, h, save_every=k,  # noqa: E731
+                                traced_stride=True, **options)
     coarse = run(dt, save_every)
     for level in range(levels + 1):
         h = dt / REFINE ** level

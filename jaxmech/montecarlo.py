@@ -43,14 +43,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import convergence, distributed
+from . import _precision, convergence, distributed
 from . import metrics as _metrics
 from .control import Gains
 from .io import config_hash, ensure_writable_dir, write_json, write_npz
 from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
-from .simulate import MAX_STEPS, batch_compiler_options, check_horizon, save_stride, simulate, suggested_dt
+from .simulate import MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, save_stride, suggested_dt
 from .status import Status
 
 CANDIDATES = 32
@@ -196,33 +196,34 @@ def summarize(result: MonteCarloResult) -> dict:
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_function(geometry, formulation, nominal_items, t_final, dt, save_every, integrator, switching, regressor, has_friction,
+def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, switching, regressor, has_friction,
                     has_force, mesh, envelope_stride):
     """The jitted (and sharded) chunk runner for one static configuration.
 
-    Gains, reference and initial state are traced arguments, so studies that differ only in
-    them (the paper's and the tuned gains, say) share one compilation.  The nominal parameters
-    (``nominal_items``, sorted ``(name, value)`` pairs) stay constants the trace can fold.
+    Gains, reference, initial state, the step and the steps between samples are traced arguments, so
+    studies that differ only in them (the paper's and the tuned gains, say, or a study and its step check
+    at dt/4 on as many samples) share one compilation.  The nominal parameters (``nominal_items``, sorted
+    ``(name, value)`` pairs) stay constants the trace can fold.
     """
     nominal = Mechanism(geometry, formulation, dict(nominal_items))
 
-    def one(gains, reference, q0, qd0, params, mu, dq0, force):
+    def one(gains, reference, q0, qd0, dt, stride, params, mu, dq0, force):
         plant = nominal.with_params(**params)
         loads = None
         if has_friction or has_force:
             loads = Loads(slider_force=force, coulomb=mu, friction=has_friction)
         q_start = q0 + dq0
-        traj = simulate(plant, gains, reference, q_start, qd0, t_final, dt, controller=nominal, regressor=regressor,
-                        switching=switching, integrator=integrator, save_every=save_every, loads=loads)
+        traj = closed_loop_rollout(plant, gains, reference, q_start, qd0, dt, n_save, stride, controller=nominal,
+                                   regressor=regressor, switching=switching, integrator=integrator, loads=loads)
         assembles = jnp.asarray(geometry.assembles(q_start, plant.params), bool) & jnp.all(jnp.isfinite(traj.Q[0]))
         status = jnp.where(assembles, traj.status, Status.CANNOT_ASSEMBLE)
         t_status = jnp.where(assembles, traj.t_status, 0.0)
         env = slice(None, None, envelope_stride)
         return (_metrics.compute(traj), status, t_status, traj.q[env, 0], traj.tau[env, 0], traj.lam[env], q_start)
 
-    batched = jax.vmap(one, in_axes=(None,) * 4 + (0,) * 4)
+    batched = jax.vmap(one, in_axes=(None,) * 6 + (0,) * 4)
     if mesh.devices.size > 1:
-        batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 4 + (P("batch"),) * 4, out_specs=P("batch"),
+        batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 6 + (P("batch"),) * 4, out_specs=P("batch"),
                                 check_vma=False)
     return jax.jit(batched, compiler_options=batch_compiler_options())
 
@@ -308,14 +309,12 @@ def monte_carlo(
         chunk_size = config["chunk_size"]
     padded_chunk = int(math.ceil(chunk_size / n_dev) * n_dev)
 
-    chunk_function = functools.partial(
-        _chunk_function, mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
-        t_final)
-    statics = (integrator, switching, regressor, spread.friction is not None, spread.slider_force is not None, mesh,
-               envelope_stride)
-    run_chunk = chunk_function(dt, save_every, *statics)
+    run_chunk = _chunk_function(mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
+                                n_saved, integrator, switching, regressor, spread.friction is not None,
+                                spread.slider_force is not None, mesh, envelope_stride)
     # shared by every sample: host values, replicated over the mesh (on every process alike)
     shared = jax.tree_util.tree_map(np.asarray, (gains, reference, q0, qd0))
+    steps = (np.asarray(dt, _precision.float_dtype()), np.asarray(save_every, np.int32))  # dt, steps between samples
     sharding = NamedSharding(mesh, P("batch"))
     starts = list(range(0, n, chunk_size))
     done = _finished_chunks(chunk_dir, len(starts))
@@ -329,7 +328,7 @@ def monte_carlo(
             args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
             if n_dev > 1:
                 args = distributed.to_global(args, sharding)
-            mets, status, t_status, theta, tau, lam, q_start = distributed.to_host(run_chunk(*shared, *args))
+            mets, status, t_status, theta, tau, lam, q_start = distributed.to_host(run_chunk(*shared, *steps, *args))
             keep = slice(0, idx.size)
             piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
                      "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
@@ -356,21 +355,24 @@ def monte_carlo(
         result.summary["step_check"] = convergence.StepConvergence(dt, dt / convergence.REFINE, {}, {},
                                                                    (convergence.TOO_LONG,)).as_dict()
     elif step_check:
-        refined = chunk_function(dt / convergence.REFINE, save_every * convergence.REFINE, *statics)
-        check = _step_check(refined, shared, mech, spread, seed, result, step_check, n_dev, sharding, dt, save_every * dt)
+        refined = (np.asarray(dt / convergence.REFINE, steps[0].dtype), steps[1] * convergence.REFINE)
+        check = _step_check(run_chunk, (*shared, *refined), mech, spread, seed, result, step_check, n_dev, sharding, dt,
+                            save_every * dt, padded_chunk)
         result.summary["step_check"] = check.as_dict()
     return result
 
 
-def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, sharding, dt, sample_dt):
-    """:class:`jaxmech.convergence.StepConvergence` of ``k`` ok samples (evenly spread) re-run at ``dt / 4``."""
+def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, sharding, dt, sample_dt, chunk):
+    """:class:`jaxmech.convergence.StepConvergence` of ``k`` ok samples (evenly spread) re-run at ``dt / 4``, padded
+    to the study's ``chunk`` (the compiled chunk runs them) where that at most doubles them."""
     ok = np.flatnonzero(result.ok)
     refined_dt = dt / convergence.REFINE
     if ok.size == 0:
         return convergence.StepConvergence(dt, refined_dt, {}, {}, ("no ok sample",))
     rows = ok[np.unique(np.linspace(0, ok.size - 1, min(k, ok.size)).round().astype(int))]
     ids = result.index[rows]
-    padded = np.concatenate([ids, np.full(-ids.size % n_dev, ids[-1])])
+    size = ids.size + -ids.size % n_dev
+    padded = np.concatenate([ids, np.full((chunk if size <= chunk <= 2 * size else size) - ids.size, ids[-1])])
     draws = draw_samples(mech, spread, seed, padded)
     args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
     if n_dev > 1:

@@ -113,7 +113,8 @@ class Case:
         loads = Loads(coulomb=np.array([TOGGLE_FRICTION, 0.0])) if self.friction else None
         dt = self.dt / refine
         traj = simulate(mech, self.gains, reference(mech), t_final=T_FINAL, dt=dt,
-                        save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads, integrator=self.integrator)
+                        save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads, integrator=self.integrator,
+                        traced_stride=True)  # the refined run shares the compilation
         return mech, self.gains, traj
 
 

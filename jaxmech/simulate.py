@@ -121,7 +121,9 @@ def save_stride(t_final: float, dt: float, save_dt: float) -> int:
 
 
 @partial(jax.jit, static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check"))
-def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint, fuse, step_check=True):
+def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every, checkpoint, fuse, step_check=True):
+    """``n_save`` samples, each ``save_every`` steps of ``dt`` apart; ``save_every=None``: ``stride`` steps apart, a
+    traced whole number (the blocks in a ``fori_loop``), so runs with the same ``n_save`` share one compilation."""
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
     maybe_fused = scalarize if fuse else (lambda fn: fn)
@@ -182,7 +184,9 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     step_fn = jax.checkpoint(one_step) if checkpoint else one_step
 
     def save_block(carry, _):  # save_every steps, then the state reached: only (q, q̇) leave the loop
-        if save_every == 1:
+        if save_every is None:  # a while loop: forward-mode derivatives only
+            carry = jax.lax.fori_loop(0, stride, lambda _, c: step_fn(c, None)[0], carry)
+        elif save_every == 1:
             carry = step_fn(carry, None)[0]
         else:
             carry = jax.lax.scan(step_fn, carry, None, length=save_every)[0]
@@ -195,7 +199,7 @@ def _rollout(system, q0, qd0, dt, *, integrator, n_save, save_every, checkpoint,
     # sample i is the state after i·save_every steps, at t = (i·save_every)·dt (the loop's step count k is the
     # same whole number in floating point); the signals are the same function of the same states, evaluated
     # for all samples at once after the loop (a single run: 2.6x faster than saving 17 signals every step)
-    t_all = (jnp.arange(n_save) * save_every).astype(dtype) * dt
+    t_all = (jnp.arange(n_save) * (stride if save_every is None else save_every)).astype(dtype) * dt
     obs = jax.vmap(observed, in_axes=(None, 0, 0, 0))(system, t_all, q_all, qd_all)
     out = dict(t=t_all, q=q_all, qd=qd_all, **obs._asdict())
     status, t_status, failed = final[3], final[4], final[5]
@@ -316,6 +320,7 @@ def simulate(
     checkpoint: bool = False,
     fuse: bool = True,
     step_check: bool = True,
+    traced_stride: bool = False,
 ) -> Trajectory:
     """Simulate the closed loop ``plant + SMC`` from ``(q0, q̇0)`` for ``t_final`` seconds.
 
@@ -348,6 +353,10 @@ def simulate(
             (every :data:`jaxmech.stability.CHECK_EVERY` steps, the boundary layer included); a step
             beyond it gives status ``UNSTABLE_STEP``, its time, the mode's rate (``status_rate``) and
             the largest stable step there (``safe_dt``).  ``False`` skips it.
+        traced_stride: compile ``save_every`` as a traced value (the steps between samples in a
+            ``lax.fori_loop``), so runs that differ only in ``dt`` and ``save_every`` with the same number
+            of samples share one compilation, as the step check at ``dt / 4`` does
+            (:func:`jaxmech.converged_simulation`).  Forward-mode derivatives only (a while loop).
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -380,12 +389,25 @@ def simulate(
         dt = suggested_dt(plant, q0, reference.q_end, integrator, gains=gains, reference=reference, controller=controller,
                           loads=loads, regressor=regressor, switching=switching, t_final=t_final)
     n_steps = check_horizon(t_final, dt, save_every)
-    dt = float(dt)
+    return closed_loop_rollout(plant, gains, reference, q0, qd0, np.asarray(float(dt), dtype), n_steps // save_every + 1,
+                               np.asarray(save_every, np.int32) if traced_stride else save_every, controller=controller,
+                               loads=loads, regressor=regressor, switching=switching, integrator=integrator,
+                               checkpoint=checkpoint, fuse=fuse, step_check=step_check)
+
+
+def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_every, *, controller=None, loads=None,
+                        regressor="reference", switching="sat", integrator="rk4", checkpoint=False, fuse=True,
+                        step_check=True) -> Trajectory:
+    """The rollout behind :func:`simulate`, without its checks: ``n_save`` samples ``save_every`` steps of ``dt``
+    apart (``dt`` may be traced; ``save_every`` a Python int, or a traced integer array: then the runs with the
+    same ``n_save`` share one compilation, forward-mode derivatives only).  For callers that have checked
+    the inputs themselves (:func:`jaxmech.monte_carlo`)."""
     shared = controller is not None and same_kinematics(plant, controller)  # a model differing only in masses
     system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching, shared)
+    static = isinstance(save_every, (int, np.integer))
     out, status, t_status, status_rate, safe_dt = _rollout(
-        system, q0, qd0, np.asarray(dt, dtype), integrator=integrator, n_save=n_steps // save_every + 1,
-        save_every=save_every, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
+        system, q0, qd0, dt, None if static else save_every, integrator=integrator, n_save=n_save,
+        save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
     )
     return Trajectory(**out, status=status, t_status=t_status, status_rate=status_rate, safe_dt=safe_dt,
                       sliders=plant.geometry.sliders, integrator=integrator)

@@ -7,6 +7,9 @@ right.  The independent reference is tests/reference (own model, own law) integr
 Radau: nothing the engine computes enters it.
 """
 
+import logging
+
+import jax
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -111,13 +114,16 @@ def test_compare_tolerances():
     assert convergence.compare(coarse, coarse, 1e-3, 2.5e-4, 0.005, status=status).unresolved == 1
 
 
-def test_monte_carlo_reports_its_step_check(case):
+def test_monte_carlo_reports_its_step_check(case, caplog):
     mech, gains, reference, _, _ = case
     spread = paper.robustness_spread(mech)
-    good = jm.monte_carlo(mech, paper.GAINS, paper.reference(mech), spread, 6, seed=1, t_final=T_FINAL, dt=1e-3,
-                          step_check=4)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax._src.interpreters.pxla"):
+        good = jm.monte_carlo(mech, paper.GAINS, paper.reference(mech), spread, 6, seed=1, t_final=T_FINAL, dt=1e-3,
+                              step_check=4)
     check = good.summary["step_check"]
     assert check["converged"] and check["refined_dt"] == 2.5e-4 and len(check["samples"]) == 4
+    # the 4 re-runs at dt/4, padded to the study's chunk of 6, go through the study's compiled runner: one compilation
+    assert sum(r.getMessage().startswith("Compiling jit(one)") for r in caplog.records) == 1
     assert len(check["at_dt"]["peak_torque"]) == 4
     # the unresolved gains: every plant flagged at 1 ms (no ok sample to check), so the check fails
     bad = jm.monte_carlo(mech, gains, reference, spread, 6, seed=1, t_final=T_FINAL, dt=1e-3, step_check=4)

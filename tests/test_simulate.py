@@ -30,6 +30,31 @@ def test_jit_traces_once_for_new_numbers():
     assert _rollout._cache_size() == before + 1
 
 
+def test_traced_stride_shares_one_compilation_and_gives_the_same_run():
+    """``traced_stride=True``: runs with the same number of samples (dt, save_every) = (1 ms, 5) and (0.25 ms, 20), as
+    the step check makes them, compile once and equal the static-stride runs bit for bit; reverse mode is refused."""
+    runs = {}
+    before = _rollout._cache_size()
+    for dt, k in ((1e-3, 5), (2.5e-4, 20)):
+        runs[dt] = jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.4, dt, save_every=k, traced_stride=True)
+    assert _rollout._cache_size() == before + 1
+    for dt, k in ((1e-3, 5), (2.5e-4, 20)):
+        static = jm.simulate(SC, GAINS, REF, [4.712], [0.0], 0.4, dt, save_every=k)
+        for field in ("t", "q", "qd", "tau", "lam"):
+            np.testing.assert_array_equal(np.asarray(getattr(runs[dt], field)), np.asarray(getattr(static, field)))
+    assert runs[1e-3].t.shape == (81,) and np.asarray(runs[2.5e-4].t)[-1] == pytest.approx(0.4, abs=1e-15)
+    assert np.abs(np.asarray(runs[1e-3].q) - np.asarray(runs[2.5e-4].q)).max() > 0  # two different runs
+
+    def loss(lam, traced):
+        traj = jm.simulate(SC, jm.Gains(Lambda=lam, K=20.0, eps=0.05), REF, [4.712], [0.0], 0.02, 1e-3, save_every=5,
+                           traced_stride=traced)
+        return traj.q[-1, 0]
+
+    assert float(jax.jacfwd(loss)(5.0, True)) == pytest.approx(float(jax.grad(loss)(5.0, False)), rel=1e-10)
+    with pytest.raises(ValueError, match="Reverse-mode"):
+        jax.grad(loss)(5.0, True)
+
+
 def test_vmap_over_params_gains_states_and_references():
     masses = jnp.array([1.0, 1.18, 1.5])
     lams = jnp.array([4.0, 5.0, 6.0])

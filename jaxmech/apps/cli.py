@@ -542,7 +542,8 @@ def _cmd_simulate(args) -> int:
           file=sys.stderr)
     run = lambda h, k: simulate(mech, gains, ref, np.atleast_1d(q0), np.atleast_1d(qd0), args.t_final, h,  # noqa: E731
                                 regressor=args.regressor,
-                                switching=args.switching, integrator=args.integrator, save_every=k, loads=loads)
+                                switching=args.switching, integrator=args.integrator, save_every=k, loads=loads,
+                                traced_stride=True)  # the step check's run at dt/4 shares the compilation
     traj = run(dt, save_every)
     check = None
     if args.step_check:
