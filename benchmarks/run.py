@@ -212,10 +212,10 @@ def mechanisms(args, rows, goals):
     """
     B, steps = (64 if args.quick else 1024), (50 if args.quick else 500)
     fns, steps_of = {}, {}
-    # the five-bar also without the fused right-hand side and without the step check: where its time goes
+    # the five-bar (array code by default) also fused and without the step check: where its time goes
     cases = [(name, name, {}) for name in ("slider_crank", "quick_return", "toggle", "five_bar")]
-    cases += [("five_bar", "five_bar fuse=False", {"fuse": False}), ("five_bar", "five_bar step_check=False",
-                                                                     {"step_check": False})]
+    cases += [("five_bar", "five_bar fuse=True", {"fuse": True}), ("five_bar", "five_bar step_check=False",
+                                                                   {"step_check": False})]
     for name, key, options in cases:
         mech = jm.mechanism(name)
         if name in paper.ROBUST_DT:

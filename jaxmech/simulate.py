@@ -318,7 +318,7 @@ def simulate(
     switching: str = "sat",
     integrator: str = "rk4",
     checkpoint: bool = False,
-    fuse: bool = True,
+    fuse: bool | None = None,
     step_check: bool = True,
     traced_stride: bool = False,
 ) -> Trajectory:
@@ -348,7 +348,7 @@ def simulate(
         fuse: evaluate the closed loop (:mod:`jaxmech.closed_loop`: right-hand side, step check and
             observation) unrolled to scalar arithmetic (:mod:`jaxmech._scalarize`), which XLA fuses and
             vectorises over a batch; ``False`` runs the same closed loop as array code.  Same values to
-            round-off.
+            round-off.  ``None`` (default): :func:`fused_by_default`, fused for one degree of freedom.
         step_check: check the step's stability for the closed loop's fastest mode while the run goes
             (every :data:`jaxmech.stability.CHECK_EVERY` steps, the boundary layer included); a step
             beyond it gives status ``UNSTABLE_STEP``, its time, the mode's rate (``status_rate``) and
@@ -395,8 +395,19 @@ def simulate(
                                checkpoint=checkpoint, fuse=fuse, step_check=step_check)
 
 
+def fused_by_default(mech: Mechanism) -> bool:
+    """Whether :func:`simulate` fuses ``mech``'s closed loop when ``fuse=None``: for one degree of freedom.
+
+    Measured on the five-bar (two DOF, 0.3 s at 0.5 ms, a controller model 1 % off in one length, 2 host devices):
+    fused, a ``vmap`` of 64 plants ran 16.3 s against 1.2 s as array code (4.7 s against 1.0 s without the step
+    check; with the nominal controller 1.41 against 0.64 s) and compiled in 58 s of CPU against 40 s; one run
+    (B = 1) 0.083 against 0.076 s (with the nominal controller 0.016 against 0.033 s: ``fuse=True`` pays there).
+    For the one-DOF mechanisms fusing is the 3-4x of ``docs/theory.md``."""
+    return mech.dof == 1
+
+
 def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_every, *, controller=None, loads=None,
-                        regressor="reference", switching="sat", integrator="rk4", checkpoint=False, fuse=True,
+                        regressor="reference", switching="sat", integrator="rk4", checkpoint=False, fuse=None,
                         step_check=True) -> Trajectory:
     """The rollout behind :func:`simulate`, without its checks: ``n_save`` samples ``save_every`` steps of ``dt``
     apart (``dt`` may be traced; ``save_every`` a Python int, or a traced integer array: then the runs with the
@@ -405,6 +416,7 @@ def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_
     shared = controller is not None and same_kinematics(plant, controller)  # a model differing only in masses
     system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching, shared)
     static = isinstance(save_every, (int, np.integer))
+    fuse = fused_by_default(plant) if fuse is None else bool(fuse)
     out, status, t_status, status_rate, safe_dt = _rollout(
         system, q0, qd0, dt, None if static else save_every, integrator=integrator, n_save=n_save,
         save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,

@@ -2,7 +2,8 @@
 for a vector q, and the closed loop with full 2 × 2 Λ and K against an independent numpy model
 (tests/reference/five_bar.py: its own terms, law and force loop).
 
-Cheap on purpose: one compilation of the closed loop (unfused; 0.3 s at dt = 5e-4 s), the rest small compiled functions.
+Cheap on purpose: one compilation of the closed loop (array code, the two-DOF default; 0.3 s at dt = 5e-4 s), the
+rest small compiled functions.
 """
 
 import jax
@@ -217,18 +218,33 @@ def test_matrix_entries_are_tunable_values():
 
 
 def test_fused_and_unfused_closed_loop_agree():
-    """The default (fused: the right-hand side unrolled to scalar arithmetic, :mod:`jaxmech._scalarize`) and the
-    ``fuse=False`` rollouts of the five-bar under full matrix gains, a mismatched controller and the step check give
-    the same trajectory and signals to round-off (0.3 s, 600 RK4 steps, σ inside and outside the layer)."""
+    """``fuse=True`` (the closed loop unrolled to scalar arithmetic, :mod:`jaxmech._scalarize`; for two DOF not the
+    default, :func:`jaxmech.simulate.fused_by_default`) gives the array code's right-hand side, step-check
+    linearisation, placement flags and signals to round-off, under full matrix gains and a mismatched controller, at
+    the saved states of a run (0.3 s, σ inside and outside the layer).  The rollout around them is the same code."""
+    from jaxmech import closed_loop, stability
+    from jaxmech._scalarize import scalarize
+    from jaxmech.kinematics import placement
+
     q0, q1 = np.array(MECH.geometry.q0), np.array(MECH.geometry.q_target)
     plant, controller = MECH.with_params(**PLANT), MECH.with_params(**CONTROLLER)
     gains = jm.Gains(Lambda=LAMBDA, K=K, eps=EPS, alpha_bar=ALPHA_BAR, alpha=ALPHA)
     reference = jm.quintic(q0, q1, MOVE, lambda_d=LAMBDA_D)
-    runs = [jm.simulate(plant, gains, reference, q0, QD0, T_FINAL, DT, controller=controller, save_every=SAVE_EVERY,
-                        fuse=fuse) for fuse in (True, False)]
-    assert [r.status_message() for r in runs] == ["ok", "ok"]
-    for field in ("q", "qd", "tau", "lam", "lam_c", "s1", "U"):
-        a, b = (np.asarray(getattr(r, field)) for r in runs)
-        assert np.abs(b).max() > 1e-3, field  # not vacuous
-        assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max(), field  # measured: at most 1.1e-15 (λ_c)
-    assert np.abs(np.asarray(runs[0].q[-1]) - q0).min() > 0.5 * np.abs(q1 - q0).min()  # it moved
+    run = jm.simulate(plant, gains, reference, q0, QD0, T_FINAL, DT, controller=controller, save_every=SAVE_EVERY)
+    assert run.status_message() == "ok"
+    layer = np.abs(np.asarray(run.s1)) / EPS
+    assert layer.min() < 1 < layer.max()  # states inside and outside the boundary layer
+    system = closed_loop.ClosedLoop(plant, controller, gains, reference, None)
+    t, q, qd = (jnp.asarray(x) for x in (run.t, run.q, run.qd))
+    functions = {"acceleration": closed_loop.acceleration, "observe": closed_loop.observe,
+                 "layer_linearization": stability.layer_linearization,
+                 "placement": lambda system_, t_, q_, qd_: placement(system_.plant, q_)}
+    for name, fn in functions.items():
+        a, b = (jax.jit(jax.vmap(g, in_axes=(None, 0, 0, 0)))(system, t, q, qd) for g in (scalarize(fn), fn))
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+            x, y = np.asarray(x, float), np.asarray(y, float)  # the placement flags as 0/1
+            assert x.shape == y.shape and np.all(np.isfinite(y)), name
+            if y.size == 0:  # the slider signals of a linkage without sliders
+                continue
+            assert np.abs(x - y).max() <= 1e-12 * max(np.abs(y).max(), 1.0), name  # measured: ≤ 1.1e-15 relative
+    assert np.abs(np.asarray(run.q[-1]) - q0).min() > 0.5 * np.abs(q1 - q0).min()  # it moved
