@@ -536,8 +536,9 @@ def exprb43_sat(f, t, x, dt):
     ``saturated_linearize`` (the rollout
     of :func:`jaxmech.simulate` passes them for the ``sat`` law); for any other ``f`` it is :func:`exprb43`.
     Cost: the plain step and ``σ/ε`` at its end (and at its start); per edge crossed, the partial
-    steps, one more linearisation and the rest of the step (a ``lax.while_loop``: under ``vmap``
-    its body runs for every lane while any lane has an edge to place).
+    steps, one more linearisation and the rest of the step (a ``lax.while_loop`` entered only when
+    the plain step crosses an edge: under ``vmap`` its body runs for every lane while any lane has
+    one, and a step in which no lane crosses costs the plain step alone).
     """
     arg = getattr(f, "switch_argument", None)
     layer_lin = getattr(f, "layer_linearize", None)
@@ -547,26 +548,25 @@ def exprb43_sat(f, t, x, dt):
     step_from = exprb43.from_linearization
     q, v = x
     dtype = q.dtype
-    x_arg = arg(t, q, v)
 
-    def cond(state):
-        return state[2] > 0
-
-    def body(state):
-        ta, xa, h, lin, r_a, s_a, n = state
-        end = step_from(f, lin, ta, xa, h)  # the plain step over the rest of the step
+    def plain(ta, xa, h, lin, r_a, n):  # the plain step over the rest, and whether it crosses an edge to place
+        end = step_from(f, lin, ta, xa, h)
         s_end = arg(ta + h, *end)
         r1 = _layer_regime(s_end)
-        crosses = (r1 != r_a) & (n < MAX_EDGES)
+        return end, s_end, r1, (r1 != r_a) & (n < MAX_EDGES)
+
+    # the loop runs only for a step that crosses an edge: under vmap its body runs while any lane has one,
+    # so a batch in which no lane crosses pays the plain step and σ/ε at its end alone
+    def cond(state):
+        return state[-1]
+
+    def body(state):
+        ta, xa, h, lin, r_a, s_a, n, _, s_end, r1, _ = state
         edge = jnp.where(r_a != 0, r_a, r1)
 
         def g(u):  # σ/ε − edge at the end of the partial step of a fraction u of the rest
             y = step_from(f, lin, ta, xa, u * h)
             return arg(ta + u * h, *y) - edge
-
-        # Illinois on the fraction u ∈ [0, 1]: g at the start and at the plain end are of opposite signs
-        g0 = s_a - edge
-        g1 = s_end - edge
 
         def illinois(_, c):
             lo, glo, hi, ghi, side = c
@@ -577,25 +577,24 @@ def exprb43_sat(f, t, x, dt):
             hi, ghi = jnp.where(left, hi, u), jnp.where(left, jnp.where(side == -1, 0.5 * ghi, ghi), gu)
             return lo, glo, hi, ghi, jnp.where(left, -1, 1)
 
-        def split(_):
-            lo, glo, hi, ghi, _ = jax.lax.fori_loop(
-                0, EDGE_ITERATIONS, illinois, (jnp.zeros((), dtype), g0, jnp.ones((), dtype), g1, 0))
-            h1 = _secant(lo, glo, hi, ghi) * h
-            ye = step_from(f, lin, ta, xa, h1)
-            te = ta + h1
-            r_new = jnp.where(r_a != 0, 0.0, r1).astype(dtype)  # entering the layer, or leaving it through r1
-            lin_e = jax.lax.cond(r_new == 0, lambda y: layer_lin(te, *y), lambda y: flat_lin(te, *y), ye)
-            return te, ye, h - h1, lin_e, r_new, edge.astype(dtype), n + 1
+        # Illinois on the fraction u ∈ [0, 1]: g at the start and at the plain end are of opposite signs
+        lo, glo, hi, ghi, _ = jax.lax.fori_loop(
+            0, EDGE_ITERATIONS, illinois, (jnp.zeros((), dtype), s_a - edge, jnp.ones((), dtype), s_end - edge, 0))
+        h1 = _secant(lo, glo, hi, ghi) * h
+        ye = step_from(f, lin, ta, xa, h1)
+        te = ta + h1
+        r_new = jnp.where(r_a != 0, 0.0, r1).astype(dtype)  # entering the layer, or leaving it through r1
+        lin_e = jax.lax.cond(r_new == 0, lambda y: layer_lin(te, *y), lambda y: flat_lin(te, *y), ye)
+        return (te, ye, h - h1, lin_e, r_new, edge.astype(dtype), n + 1, *plain(te, ye, h - h1, lin_e, r_new, n + 1))
 
-        def done(_):
-            return ta + h, end, jnp.zeros_like(h), lin, r1, s_a, n
-
-        return jax.lax.cond(crosses, split, done, None)
-
+    t = jnp.asarray(t, dtype)
+    dt = jnp.asarray(dt, dtype)
     lin = linearize(f, t, q, v)
-    init = (jnp.asarray(t, dtype), (q, v), jnp.asarray(dt, dtype), lin, _layer_regime(x_arg), x_arg,
-            jnp.zeros((), jnp.int32))
-    return jax.lax.while_loop(cond, body, init)[1]
+    x_arg = arg(t, q, v)
+    r0 = _layer_regime(x_arg)
+    n0 = jnp.zeros((), jnp.int32)
+    init = (t, (q, v), dt, lin, r0, x_arg, n0, *plain(t, (q, v), dt, lin, r0, n0))
+    return jax.lax.while_loop(cond, body, init)[7]
 
 
 # ---------------------------------------------------------------------------------------
