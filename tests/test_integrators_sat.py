@@ -39,6 +39,62 @@ def test_without_switch_argument_it_is_exprb43():
     assert np.array_equal(a, b)
 
 
+LAYER = 0.02  # the toy with a layer a 1 ms step can enter: a step moves v by G dt = ε/2; the layer's mode is 500 1/s
+
+
+def _toy_with_layer():
+    """v̇ = −G sat(v/LAYER) with what the rollout gives exprb43_sat for ``sat``: σ/ε and the linearisations at each
+    slope."""
+    def f(t, q, v):
+        return -G * jnp.clip(v / LAYER, -1.0, 1.0)
+
+    def at_slope(slope):
+        return lambda t, q, v: integrators.Linearization(f(t, q, v), jnp.zeros((1, 1)),
+                                                         jnp.full((1, 1), -G * slope / LAYER), jnp.zeros(1))
+
+    return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v),
+                           switch_argument=lambda t, q, v: v[0] / LAYER, layer_linearize=at_slope(1.0),
+                           saturated_linearize=at_slope(0.0))
+
+
+def _exact(v0, t):
+    """q, v of q̈ = −G sat(q̇/ε) from (0, v0 ≥ 0), ε = LAYER: v falls at the rate G to the layer's edge ε (at t1), then
+    decays as ε exp(−G (t − t1)/ε)."""
+    t1 = max(v0 - LAYER, 0.0) / G
+    v1 = min(v0, LAYER)
+    before = t < t1
+    tau = np.maximum(t - t1, 0.0)
+    q = np.where(before, v0 * t - 0.5 * G * t**2,
+                 v0 * t1 - 0.5 * G * t1**2 + v1 * LAYER / G * (1 - np.exp(-G * tau / LAYER)))
+    v = np.where(before, v0 - G * t, v1 * np.exp(-G * tau / LAYER))
+    return np.stack([q, v], axis=1)
+
+
+def test_split_step_is_exact_on_the_toy_layer_and_each_lane_of_a_batch_is_its_own_run():
+    """On v̇ = −G sat(v/ε) (piecewise linear: an exponential step is exact on each piece) exprb43_sat at 1 ms follows
+    the exact solution through the entry into the layer, where plain exprb43 does not.  Under vmap, a lane that
+    starts inside the layer (it never crosses) and lanes entering it in different steps give their own single
+    runs: the edge search's while loop, entered for some lanes, leaves the others be."""
+    rhs = _toy_with_layer()
+    v0s = (0.5 * LAYER, 0.0323456, 0.0434567)  # inside the layer from t = 0; entering it at 1.23 and 2.35 ms
+    t = np.arange(1, round(T / DT) + 1) * DT
+    single = [_run(integrators.exprb43_sat, rhs, v0) for v0 in v0s]
+    for v0, run in zip(v0s, single):
+        # measured: 1.4e-9 relative at most, the edge placed by EDGE_ITERATIONS = 4 Illinois iterations
+        np.testing.assert_allclose(run, _exact(v0, t), rtol=1e-8, atol=1e-12 * v0)
+    assert np.abs(_run(integrators.exprb43, rhs, v0s[1]) - _exact(v0s[1], t)).max() > 1e-6
+
+    def lane(v0):
+        def body(x, k):
+            x = integrators.exprb43_sat(rhs, k * DT, x, DT)
+            return x, (x[0][0], x[1][0])
+
+        return jax.lax.scan(body, (jnp.zeros(1), jnp.full(1, v0)), jnp.arange(round(T / DT), dtype=float))[1]
+
+    q, v = jax.jit(jax.vmap(lane))(jnp.asarray(v0s))
+    np.testing.assert_allclose(np.stack([np.asarray(q), np.asarray(v)], axis=2), np.stack(single), rtol=1e-14, atol=1e-20)
+
+
 def test_quick_return_at_1ms_against_rk4_at_1us():
     """The paper's quick-return move through the layer's entry at t = 0.38 s: exprb43_sat at 1 ms (the paper's
     DT) within 1e-6 rad of RK4 at 1 µs; the plain exponential step is off by more than 1e-3 rad."""
