@@ -78,21 +78,23 @@ def test_split_step_is_exact_on_the_toy_layer_and_each_lane_of_a_batch_is_its_ow
     rhs = _toy_with_layer()
     v0s = (0.5 * LAYER, 0.0323456, 0.0434567)  # inside the layer from t = 0; entering it at 1.23 and 2.35 ms
     t = np.arange(1, round(T / DT) + 1) * DT
-    single = [_run(integrators.exprb43_sat, rhs, v0) for v0 in v0s]
-    for v0, run in zip(v0s, single):
-        # measured: 1.4e-9 relative at most, the edge placed by EDGE_ITERATIONS = 4 Illinois iterations
-        np.testing.assert_allclose(run, _exact(v0, t), rtol=1e-8, atol=1e-12 * v0)
-    assert np.abs(_run(integrators.exprb43, rhs, v0s[1]) - _exact(v0s[1], t)).max() > 1e-6
 
-    def lane(v0):
+    def lane(v0, step=integrators.exprb43_sat):
         def body(x, k):
-            x = integrators.exprb43_sat(rhs, k * DT, x, DT)
-            return x, (x[0][0], x[1][0])
+            x = step(rhs, k * DT, x, DT)
+            return x, jnp.stack([x[0][0], x[1][0]])
 
         return jax.lax.scan(body, (jnp.zeros(1), jnp.full(1, v0)), jnp.arange(round(T / DT), dtype=float))[1]
 
-    q, v = jax.jit(jax.vmap(lane))(jnp.asarray(v0s))
-    np.testing.assert_allclose(np.stack([np.asarray(q), np.asarray(v)], axis=2), np.stack(single), rtol=1e-14, atol=1e-20)
+    one = jax.jit(lane)  # one compilation for the three single runs
+    single = [np.asarray(one(v0)) for v0 in v0s]
+    for v0, run in zip(v0s, single):
+        # measured: 1.4e-9 relative at most, the edge placed by EDGE_ITERATIONS = 4 Illinois iterations
+        np.testing.assert_allclose(run, _exact(v0, t), rtol=1e-8, atol=1e-12 * v0)
+    plain = np.asarray(jax.jit(lambda v0: lane(v0, integrators.exprb43))(v0s[1]))
+    assert np.abs(plain - _exact(v0s[1], t)).max() > 1e-6
+    batched = np.asarray(jax.jit(jax.vmap(lane))(jnp.asarray(v0s)))
+    np.testing.assert_allclose(batched, np.stack(single), rtol=1e-14, atol=1e-20)
 
 
 def test_quick_return_at_1ms_against_rk4_at_1us():
