@@ -398,7 +398,8 @@ def simulate(
 def fused_by_default(mech: Mechanism) -> bool:
     """Whether :func:`simulate` fuses ``mech``'s closed loop when ``fuse=None``: for one degree of freedom.
 
-    Measured on the five-bar (two DOF, 0.3 s at 0.5 ms, a controller model 1 % off in one length, 2 host devices):
+    Measured once on the five-bar (a one-off script, not in ``benchmarks/``; two DOF, 0.3 s at 0.5 ms, a controller
+    model 1 % off in one length, 2 host devices):
     fused, a ``vmap`` of 64 plants ran 16.3 s against 1.2 s as array code (4.7 s against 1.0 s without the step
     check; with the nominal controller 1.41 against 0.64 s) and compiled in 58 s of CPU against 40 s; one run
     (B = 1) 0.083 against 0.076 s (with the nominal controller 0.016 against 0.033 s: ``fuse=True`` pays there).

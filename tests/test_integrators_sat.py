@@ -15,21 +15,25 @@ G, EPS = 10.0, 1e-4  # v̇ = −G sat(v/ε): the layer's mode is G/ε = 1e5 1/s,
 DT, T = 1e-3, 0.03
 
 
-def _toy():
+def _toy(eps=EPS):
     """A plain right-hand side (no σ/ε, no layer linearisations) with sat's kinks."""
     def f(t, q, v):
-        return -G * jnp.clip(v / EPS, -1.0, 1.0)
+        return -G * jnp.clip(v / eps, -1.0, 1.0)
 
     return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v))
 
 
-def _run(step, f, v0):
+def _lane(step, f, v0):
+    """``(q, v)`` after each of the ``T/DT`` steps from ``(0, v0)``, shape ``(steps, 2)``."""
     def body(x, k):
         x = step(f, k * DT, x, DT)
-        return x, (x[0][0], x[1][0])
+        return x, jnp.stack([x[0][0], x[1][0]])
 
-    _, (q, v) = jax.jit(lambda: jax.lax.scan(body, (jnp.zeros(1), jnp.full(1, v0)), jnp.arange(round(T / DT), dtype=float)))()
-    return np.stack([np.asarray(q), np.asarray(v)], axis=1)
+    return jax.lax.scan(body, (jnp.zeros(1), jnp.full(1, v0)), jnp.arange(round(T / DT), dtype=float))[1]
+
+
+def _run(step, f, v0):
+    return np.asarray(jax.jit(lambda: _lane(step, f, v0))())
 
 
 def test_without_switch_argument_it_is_exprb43():
@@ -45,16 +49,15 @@ LAYER = 0.02  # the toy with a layer a 1 ms step can enter: a step moves v by G 
 def _toy_with_layer():
     """v̇ = −G sat(v/LAYER) with what the rollout gives exprb43_sat for ``sat``: σ/ε and the linearisations at each
     slope."""
-    def f(t, q, v):
-        return -G * jnp.clip(v / LAYER, -1.0, 1.0)
+    plain = _toy(LAYER)
+    f = plain.f
 
     def at_slope(slope):
         return lambda t, q, v: integrators.Linearization(f(t, q, v), jnp.zeros((1, 1)),
                                                          jnp.full((1, 1), -G * slope / LAYER), jnp.zeros(1))
 
-    return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v),
-                           switch_argument=lambda t, q, v: v[0] / LAYER, layer_linearize=at_slope(1.0),
-                           saturated_linearize=at_slope(0.0))
+    return integrators.RHS(f, plain.linearize, switch_argument=lambda t, q, v: v[0] / LAYER,
+                           layer_linearize=at_slope(1.0), saturated_linearize=at_slope(0.0))
 
 
 def _exact(v0, t):
@@ -79,20 +82,15 @@ def test_split_step_is_exact_on_the_toy_layer_and_each_lane_of_a_batch_is_its_ow
     v0s = (0.5 * LAYER, 0.0323456, 0.0434567)  # inside the layer from t = 0; entering it at 1.23 and 2.35 ms
     t = np.arange(1, round(T / DT) + 1) * DT
 
-    def lane(v0, step=integrators.exprb43_sat):
-        def body(x, k):
-            x = step(rhs, k * DT, x, DT)
-            return x, jnp.stack([x[0][0], x[1][0]])
-
-        return jax.lax.scan(body, (jnp.zeros(1), jnp.full(1, v0)), jnp.arange(round(T / DT), dtype=float))[1]
+    def lane(v0):
+        return _lane(integrators.exprb43_sat, rhs, v0)
 
     one = jax.jit(lane)  # one compilation for the three single runs
     single = [np.asarray(one(v0)) for v0 in v0s]
     for v0, run in zip(v0s, single):
         # measured: 1.4e-9 relative at most, the edge placed by EDGE_ITERATIONS = 4 Illinois iterations
         np.testing.assert_allclose(run, _exact(v0, t), rtol=1e-8, atol=1e-12 * v0)
-    plain = np.asarray(jax.jit(lambda v0: lane(v0, integrators.exprb43))(v0s[1]))
-    assert np.abs(plain - _exact(v0s[1], t)).max() > 1e-6
+    assert np.abs(_run(integrators.exprb43, rhs, v0s[1]) - _exact(v0s[1], t)).max() > 1e-6
     batched = np.asarray(jax.jit(jax.vmap(lane))(jnp.asarray(v0s)))
     np.testing.assert_allclose(batched, np.stack(single), rtol=1e-14, atol=1e-20)
 
