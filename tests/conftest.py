@@ -1,8 +1,35 @@
-"""Tests run in float64 (the library itself never flips the flag), and write only inside pytest's temporary folders."""
+"""Tests run in float64 (the library itself never flips the flag), and write only inside pytest's temporary folders.
+
+They compile with XLA:CPU's earlier elemental emitters (``--xla_cpu_use_fusion_emitters=false``), set here before
+JAX starts and inherited by the CLI's and the distributed test's subprocesses: the suite is mostly compilation, and
+this halves it (backend compilation 860 → 453 s of CPU, the suite 13.4 → 8.8 minutes on the 2-core machine, the same
+tests passing).  ``JAXMECH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults, as the library compiles for a
+user (the suite passes both ways).  The flag is set only where this jaxlib knows it: XLA aborts on an unknown flag.
+"""
 
 import os
+import subprocess
+import sys
 
-import jax
+TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _compile_faster():
+    """Append :data:`TEST_XLA_FLAG` to ``XLA_FLAGS`` if a throw-away interpreter accepts it (once per run: the
+    pytest-xdist workers inherit the variable)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("JAXMECH_TEST_XLA_DEFAULTS") == "1" or TEST_XLA_FLAG in flags:
+        return
+    env = {**os.environ, "XLA_FLAGS": f"{flags} {TEST_XLA_FLAG}".strip(), "JAX_PLATFORMS": "cpu"}
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"],
+                           env=env, capture_output=True)
+    if probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+
+
+_compile_faster()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

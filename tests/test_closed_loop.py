@@ -225,8 +225,10 @@ def test_simulate_runs_the_lean_loop_and_shares_kinematics_only_when_safe():
 
 
 def test_gradients_through_simulate_match_central_differences():
-    """jax.grad (with and without checkpointing) and jacfwd of a loss of a lean rollout w.r.t. gains and plant
-    parameters (a length and a mass, the controller keeping the nominal model: shared kinematics for the mass)."""
+    """jax.grad (checkpointed, as the tuner takes it) and jacfwd of a loss of a lean rollout w.r.t. gains and plant
+    parameters (a length and a mass, the controller keeping the nominal model: shared kinematics for the mass).
+    Reverse mode without checkpointing (the same transpose rules, 12.6 s more of compilation here) is checked in
+    test_simulate.py::test_traced_stride_shares_one_compilation_and_gives_the_same_run."""
     nominal = jm.mechanism("slider_crank")
     ref = _reference(nominal.geometry)
     loads = jm.Loads(slider_force=2.0, coulomb=0.3, viscous=0.5, smoothing=0.05)
@@ -243,5 +245,5 @@ def test_gradients_through_simulate_match_central_differences():
     fd = np.array([(f(x.at[i].add(h)) - f(x.at[i].add(-h))) / (2 * h)
                    for i, h in enumerate(1e-6 * np.abs(np.asarray(x)))])
     assert np.all(np.abs(fd) > 1e-8)
-    for g in (jax.jit(jax.grad(loss))(x), jax.jit(jax.grad(lambda x: loss(x, True)))(x), jax.jit(jax.jacfwd(loss))(x)):
+    for g in (jax.jit(jax.grad(lambda x: loss(x, True)))(x), jax.jit(jax.jacfwd(loss))(x)):
         np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5, atol=1e-9)

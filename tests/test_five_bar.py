@@ -6,6 +6,8 @@ Cheap on purpose: one compilation of the closed loop (array code, the two-DOF de
 rest small compiled functions.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -101,6 +103,7 @@ def _quintic(q0, q1, T):
     return desired
 
 
+@functools.cache  # one run for the two tests below when they share a worker
 def _runs():
     nominal = MECH
     q0, q1 = np.array(nominal.geometry.q0), np.array(nominal.geometry.q_target)  # IK of P_START, P_TARGET
@@ -226,22 +229,25 @@ def test_fused_and_unfused_closed_loop_agree():
     from jaxmech._scalarize import scalarize
     from jaxmech.kinematics import placement
 
-    q0, q1 = np.array(MECH.geometry.q0), np.array(MECH.geometry.q_target)
-    plant, controller = MECH.with_params(**PLANT), MECH.with_params(**CONTROLLER)
-    gains = jm.Gains(Lambda=LAMBDA, K=K, eps=EPS, alpha_bar=ALPHA_BAR, alpha=ALPHA)
-    reference = jm.quintic(q0, q1, MOVE, lambda_d=LAMBDA_D)
-    run = jm.simulate(plant, gains, reference, q0, QD0, T_FINAL, DT, controller=controller, save_every=SAVE_EVERY)
+    run, _, _, (_, _, q0, q1) = _runs()  # the run of the test above (one compilation for both)
     assert run.status_message() == "ok"
     layer = np.abs(np.asarray(run.s1)) / EPS
     assert layer.min() < 1 < layer.max()  # states inside and outside the boundary layer
-    system = closed_loop.ClosedLoop(plant, controller, gains, reference, None)
+    plant, controller = MECH.with_params(**PLANT), MECH.with_params(**CONTROLLER)
+    gains = jm.Gains(Lambda=LAMBDA, K=K, eps=EPS, alpha_bar=ALPHA_BAR, alpha=ALPHA)
+    system = closed_loop.ClosedLoop(plant, controller, gains, jm.quintic(q0, q1, MOVE, lambda_d=LAMBDA_D), None)
     t, q, qd = (jnp.asarray(x) for x in (run.t, run.q, run.qd))
-    functions = {"acceleration": closed_loop.acceleration, "observe": closed_loop.observe,
-                 "layer_linearization": stability.layer_linearization,
-                 "placement": lambda system_, t_, q_, qd_: placement(system_.plant, q_)}
-    for name, fn in functions.items():
-        a, b = (jax.jit(jax.vmap(g, in_axes=(None, 0, 0, 0)))(system, t, q, qd) for g in (scalarize(fn), fn))
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+
+    def everything(system_, t_, q_, qd_):  # one program per form: the kinematics they share compiled once
+        return {"acceleration": closed_loop.acceleration(system_, t_, q_, qd_),
+                "observe": closed_loop.observe(system_, t_, q_, qd_),
+                "layer_linearization": stability.layer_linearization(system_, t_, q_, qd_),
+                "placement": placement(system_.plant, q_)}
+
+    fused, array = (jax.jit(jax.vmap(g, in_axes=(None, 0, 0, 0)))(system, t, q, qd) for g in (scalarize(everything), everything))
+    assert set(fused) == set(array) == {"acceleration", "observe", "layer_linearization", "placement"}
+    for name in array:
+        for x, y in zip(jax.tree_util.tree_leaves(fused[name]), jax.tree_util.tree_leaves(array[name]), strict=True):
             x, y = np.asarray(x, float), np.asarray(y, float)  # the placement flags as 0/1
             assert x.shape == y.shape and np.all(np.isfinite(y)), name
             if y.size == 0:  # the slider signals of a linkage without sliders
