@@ -9,7 +9,7 @@ import optax
 import pytest
 
 import jaxmech as jm
-from tuning import Objective, TuningError, default_optimizer, lbfgs_optimizer, make_loss, tune
+from tuning import Objective, TuningError, default_optimizer, initial_state, lbfgs_optimizer, make_loss, tune
 from tuning import params as gp
 from tuning.optimize import jacobian_by_directions
 
@@ -153,6 +153,24 @@ def test_lbfgs_descends_and_counts_its_line_search(tmp_path):
                    resume=True, checkpoint_every=2, **KW)
     np.testing.assert_array_equal(res.z, resumed.z)  # the L-BFGS memory survives the checkpoint
     assert res.history == resumed.history
+
+
+def test_line_search_update_compiles_once():
+    """The state from ``initial_state`` has the types every update returns, so the jitted L-BFGS update (a loss
+    rollout inside) compiles once, not again at the second step (optax starts a counter weakly typed)."""
+    loss = lambda z: jnp.sum((z - 1.0) ** 2) + jnp.sum(z ** 4)  # noqa: E731
+    for opt in (lbfgs_optimizer(), default_optimizer()):
+        z = jnp.zeros(3)
+        state = initial_state(opt, z)
+        extra = isinstance(opt, optax.GradientTransformationExtraArgs)
+        update = jax.jit(lambda g, s, z_, v: opt.update(g, s, z_, value=v, grad=g, value_fn=loss) if extra
+                         else opt.update(g, s, z_))
+        for _ in range(3):
+            v, g = jax.value_and_grad(loss)(z)
+            updates, state = update(g, state, z, v)
+            z = optax.apply_updates(z, updates)
+        assert update._cache_size() == 1
+        assert float(loss(z)) < float(loss(jnp.zeros(3)))
 
 
 def test_result_is_the_best_iterate_and_spikes_are_clipped():

@@ -8,10 +8,10 @@ reports progress through a callback; the ``jaxmech tune`` command prints it.
 """
 
 from .objective import PRESETS, TERMS, Objective, check_preset
-from .optimize import (DEFAULT_SURROGATE, TuneResult, TuningError, check_options, default_optimizer, lbfgs_optimizer,
-                       make_loss, training_plants, tune)
+from .optimize import (DEFAULT_SURROGATE, TuneResult, TuningError, check_options, default_optimizer, initial_state,
+                       lbfgs_optimizer, make_loss, training_plants, tune)
 from .params import DEFAULT_BOUNDS, TUNABLE
 from .surrogate import Surrogate
 
-__all__ = ["DEFAULT_BOUNDS", "DEFAULT_SURROGATE", "PRESETS", "TERMS", "TUNABLE", "Objective", "Surrogate", "TuneResult", "TuningError", "check_options",
+__all__ = ["DEFAULT_BOUNDS", "DEFAULT_SURROGATE", "PRESETS", "TERMS", "TUNABLE", "Objective", "Surrogate", "TuneResult", "TuningError", "check_options", "initial_state",
            "check_preset", "default_optimizer", "lbfgs_optimizer", "make_loss", "training_plants", "tune"]

@@ -177,8 +177,10 @@ def gradient(value_and_grad, z0, budget: float, step_cost: float, optimizer, lab
     import jax
     import optax
 
+    from .optimize import initial_state
+
     z = jax.numpy.asarray(z0, float)
-    state = optimizer.init(z)
+    state = initial_state(optimizer, z)  # the types every later step's state has: one compilation of the update
     extra = isinstance(optimizer, optax.GradientTransformationExtraArgs)
     update = jax.jit((lambda g, s, z, v: optimizer.update(g, s, z, value=v, grad=g, value_fn=loss)) if extra
                      else (lambda g, s, z, v: optimizer.update(g, s, z)))

@@ -334,7 +334,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     else:
         update = jax.jit(lambda g, state, z, val, d: opt.update(g, state, z))
     z = gainparams.from_gains(init, names, bounds, move_time)
-    state = opt.init(z)
+    state = initial_state(opt, z)
     if surrogate.widen_steps and optax.tree_utils.tree_get(state, "num_linesearch_steps", default=None) is not None:
         raise ValueError("continuation in eps (widen_steps) changes the loss between steps; it needs an optimiser "
                          "without a line search (Adam)")
@@ -495,6 +495,16 @@ def lbfgs_optimizer(memory_size: int = 10, max_backtracking_steps: int = 12) -> 
     search = optax.scale_by_backtracking_linesearch(max_backtracking_steps=max_backtracking_steps, decrease_factor=0.5,
                                                     max_learning_rate=1.0, store_grad=False)
     return optax.lbfgs(memory_size=memory_size, linesearch=search)
+
+
+def initial_state(optimizer: optax.GradientTransformation, z):
+    """``optimizer.init(z)`` with every leaf strongly typed, like the state an update returns.
+
+    ``optax.lbfgs`` starts its ``num_linesearch_steps`` as a weakly typed integer and returns it
+    strongly typed, so a jitted update compiled for the initial state compiled again at the second
+    step (measured on the 33-value study: 9.3 s, which that run timed as the optimiser's).
+    """
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), optimizer.init(z))
 
 
 def _line_search_evaluations(state) -> int:
