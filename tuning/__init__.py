@@ -13,5 +13,5 @@ from .optimize import (DEFAULT_SURROGATE, TuneResult, TuningError, check_options
 from .params import DEFAULT_BOUNDS, TUNABLE
 from .surrogate import Surrogate
 
-__all__ = ["DEFAULT_BOUNDS", "DEFAULT_SURROGATE", "PRESETS", "TERMS", "TUNABLE", "Objective", "Surrogate", "TuneResult", "TuningError", "check_options", "initial_state",
-           "check_preset", "default_optimizer", "lbfgs_optimizer", "make_loss", "training_plants", "tune"]
+__all__ = ["DEFAULT_BOUNDS", "DEFAULT_SURROGATE", "PRESETS", "TERMS", "TUNABLE", "Objective", "Surrogate", "TuneResult", "TuningError", "check_options",
+           "check_preset", "default_optimizer", "initial_state", "lbfgs_optimizer", "make_loss", "training_plants", "tune"]
