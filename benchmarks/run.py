@@ -240,8 +240,8 @@ def mechanisms(args, rows, goals):
 def single(args, rows, goals):
     """One interactive run: ``jm.simulate(slider_crank, paper gains, set-point, t_final=2, dt=1e-3)``, every step saved.
 
-    Timed as a user calls it (input checks included) and as the compiled rollout alone, beside
-    the closed-form JAX baseline at B = 1 on one device.
+    Timed as a user calls it (input checks included) and as the compiled rollout alone, which returns q only
+    (XLA drops the signals the call computes), beside the closed-form JAX baseline at B = 1 on one device.
     """
     mech = jm.mechanism("slider_crank")
     ref, t_final, dt = paper.reference(mech), 2.0, 1e-3
