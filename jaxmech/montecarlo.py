@@ -50,7 +50,8 @@ from .io import config_hash, ensure_writable_dir, write_json, write_npz
 from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
-from .simulate import MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, save_stride, suggested_dt
+from .simulate import (MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, fused_by_default, save_stride,
+                       suggested_dt)
 from .status import Status
 
 CANDIDATES = 32
@@ -225,7 +226,7 @@ def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, sw
     if mesh.devices.size > 1:
         batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 6 + (P("batch"),) * 4, out_specs=P("batch"),
                                 check_vma=False)
-    return jax.jit(batched, compiler_options=batch_compiler_options())
+    return jax.jit(batched, compiler_options=batch_compiler_options(fused_by_default(nominal), integrator))
 
 
 def monte_carlo(

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -219,10 +219,36 @@ has it).  Measured (``benchmarks/lean_vs_array.py``, 2 host devices, loaded mach
 throughput of the default at B = 1,024 and 16,384 for the slider-crank, quick-return and toggle; no
 clear effect at B = 1."""
 
+FUSED_BATCH_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""Added for a batch of fused closed loops stepped by an explicit integrator: XLA:CPU's elemental emitters instead
+of its fusion emitters.  Measured side by side (``benchmarks/run.py --only closed_form,mechanisms``, the flag set
+for the whole process in one of two back-to-back runs, 2 host devices, 2026-12-15): the slider-crank at
+B = 16,384 35.8 → 50.2 M sample-steps/s, at B = 1,024 the slider-crank, quick-return (RK4, 1 µs) and toggle
+1.1–1.4× faster, the fused five-bar 0.26 → 3.9 M; but the five-bar's array code 0.27 → 0.23 M, an
+``exprb43_sat`` batch 1.1× slower and the gradients 1.2–1.4× slower (a one-off script), so only there.  Set only
+where this XLA knows the option (later releases drop it)."""
 
-def batch_compiler_options() -> dict | None:
-    """:data:`BATCH_COMPILER_OPTIONS` when the default backend is the CPU, else ``None`` (for ``jax.jit``)."""
-    return dict(BATCH_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
+
+@cache
+def _xla_accepts(option: str, value) -> bool:
+    """Whether this XLA's CPU compiler takes ``option`` (a trivial program compiled with it, once)."""
+    try:
+        jax.jit(lambda x: x + 1).lower(1.0).compile(compiler_options={option: value})
+    except Exception:  # an unknown option is an XlaRuntimeError, whose class moved between jaxlib releases
+        return False
+    return True
+
+
+def batch_compiler_options(fused: bool = False, integrator: str = "rk4") -> dict | None:
+    """XLA options for ``jax.jit`` of a batch of rollouts: :data:`BATCH_COMPILER_OPTIONS` when the default backend is
+    the CPU, with :data:`FUSED_BATCH_COMPILER_OPTIONS` where the closed loop is ``fused`` (:func:`fused_by_default`
+    for ``fuse=None``) and ``integrator`` explicit; ``None`` on other backends."""
+    if jax.default_backend() != "cpu":
+        return None
+    options = dict(BATCH_COMPILER_OPTIONS)
+    if fused and integrator not in integrators.IMPLICIT:
+        options.update({k: v for k, v in FUSED_BATCH_COMPILER_OPTIONS.items() if _xla_accepts(k, v)})
+    return options
 
 
 def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "rk4", *, gains: Gains | None = None,

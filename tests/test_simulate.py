@@ -236,3 +236,17 @@ def test_references_quintic_and_periodic():
         np.testing.assert_allclose(jm.reference.evaluate(ref, t)[2], qdd_fd, rtol=1e-6)
     tr = jm.simulate(SC, GAINS, jm.quintic(4.712, 5.76, 0.5, lambda_d=15.0), [4.712], [0.0], 1.0, 1e-3, save_every=10)
     assert float(jnp.abs(tr.q[:, 0] - tr.q_d[:, 0]).max()) < 0.05
+
+
+def test_batch_compiler_options_add_the_elemental_emitters_only_to_fused_explicit_batches():
+    """512-bit vectors for every CPU batch; XLA:CPU's elemental emitters only for a fused closed loop under an explicit
+    integrator (where they were measured faster), and only if this XLA takes the option (an unknown one is refused)."""
+    from jaxmech.simulate import _xla_accepts
+
+    assert jm.batch_compiler_options() == {"xla_cpu_prefer_vector_width": 512}
+    assert jm.batch_compiler_options(True, "exprb43_sat") == {"xla_cpu_prefer_vector_width": 512}
+    fused = jm.batch_compiler_options(True, "rk4")
+    assert fused["xla_cpu_prefer_vector_width"] == 512
+    assert ("xla_cpu_use_fusion_emitters" in fused) == _xla_accepts("xla_cpu_use_fusion_emitters", False)
+    assert not _xla_accepts("xla_cpu_no_such_option", True)
+    assert _xla_accepts("xla_cpu_prefer_vector_width", 512)
