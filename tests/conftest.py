@@ -2,9 +2,10 @@
 
 They compile with XLA:CPU's earlier elemental emitters (``--xla_cpu_use_fusion_emitters=false``), set here before
 JAX starts and inherited by the CLI's and the distributed test's subprocesses: the suite is mostly compilation, and
-this halves that (backend compilation 860 → 453 s of CPU; the suite 13.4 → 8.8 minutes on the 2-core machine, the same
-tests passing).  ``JAXMECH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults, as the library compiles for a
-user everything but its fused forward batches (:func:`jaxmech.batch_compiler_options`); the suite passes both ways.  The flag is set only where this jaxlib knows it: XLA aborts on an unknown flag.
+this halves that (backend compilation 860 → 453 s of CPU; the suite 13.4 → 8.8 minutes on the 2-core machine, the
+same tests passing).  ``JAXMECH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults, as the library compiles
+everything for a user but its fused forward batches (:func:`jaxmech.batch_compiler_options`); the suite passes both
+ways.  The flag is set only where this jaxlib knows it: XLA aborts on an unknown flag.
 """
 
 import os
