@@ -221,12 +221,13 @@ clear effect at B = 1."""
 
 FUSED_BATCH_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 """Added for a batch of fused closed loops stepped by an explicit integrator: XLA:CPU's elemental emitters instead
-of its fusion emitters.  Measured side by side (``benchmarks/run.py --only closed_form,mechanisms``, the flag set
-for the whole process in one of two back-to-back runs, 2 host devices, 2026-12-15): the slider-crank at
-B = 16,384 35.8 → 50.2 M sample-steps/s, at B = 1,024 the slider-crank, quick-return (RK4, 1 µs) and toggle
-1.1–1.4× faster, the fused five-bar 0.26 → 3.9 M; but the five-bar's array code 0.27 → 0.23 M, an
-``exprb43_sat`` batch 1.1× slower and the gradients 1.2–1.4× slower (a one-off script), so only there.  Set only
-where this XLA knows the option (later releases drop it)."""
+of its fusion emitters.  Measured in back-to-back runs of ``benchmarks/run.py --only closed_form,mechanisms``
+(2 host devices, 2026-12-15; ``benchmarks/results/2026-12-15T181551-before-elemental-emitters.json`` against
+``…T181829.json``): the slider-crank at B = 16,384 35.8 → 47.9 M sample-steps/s, at B = 1,024 the slider-crank,
+quick-return (RK4, 1 µs) and toggle 1.2× faster, the fused five-bar 0.26 → 3.9 M.  With the option set for every
+program (``XLA_FLAGS``, ``…T181656-elemental-emitters-everywhere.json``) the five-bar's array code ran 0.27 → 0.23 M,
+and a one-off script measured an ``exprb43_sat`` batch 1.1× and the gradients 1.2–1.4× slower: so only fused
+explicit batches get it.  Set only where this XLA knows the option (later releases drop it)."""
 
 
 @cache
