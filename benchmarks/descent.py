@@ -83,7 +83,7 @@ def variants(rho):
 
 def setting(mech_name="slider_crank"):
     mech = jm.mechanism(mech_name)
-    dt = paper.ROBUST_DT[mech_name]
+    dt = paper.RK4_DT[mech_name]
     ref = paper.reference(mech)
     nominal = jm.simulate(mech, PAPER, ref, t_final=2.0, dt=dt, save_every=jm.save_stride(2.0, dt, paper.SAVE_DT))
     limit = float(jm.metrics.peak_torque(nominal))

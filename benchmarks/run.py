@@ -210,9 +210,9 @@ def mechanisms(args, rows, goals):
     """The three paper mechanisms and the five-bar side by side, B = 1,024 on 2 devices, the controller keeping the
     nominal model.
 
-    Each paper mechanism at the step its robustness runs use (``jaxmech.paper.ROBUST_DT``), the five-bar (two DOF,
-    full 2 × 2 gains, :func:`bench_case`) at its suggested step (:func:`jaxmech.suggested_dt`), with the default
-    integrator; the rate is per sample-step, so it measures the cost of one step of each model.
+    Each paper mechanism at an RK4 step the step check accepts on all its drawn plants (``jaxmech.paper.RK4_DT``),
+    the five-bar (two DOF, full 2 × 2 gains, :func:`bench_case`) at its suggested step (:func:`jaxmech.suggested_dt`),
+    with the default integrator; the rate is per sample-step, so it measures the cost of one step of each model.
     """
     B, steps = (64 if args.quick else 1024), (50 if args.quick else 500)
     fns, steps_of = {}, {}
@@ -222,8 +222,8 @@ def mechanisms(args, rows, goals):
                                                                    {"step_check": False})]
     for name, key, options in cases:
         mech = jm.mechanism(name)
-        if name in paper.ROBUST_DT:
-            steps_of[key] = paper.ROBUST_DT[name]
+        if name in paper.RK4_DT:
+            steps_of[key] = paper.RK4_DT[name]
         else:
             gains, ref = bench_case(mech)
             steps_of[key] = jm.suggested_dt(mech, gains=gains, reference=ref)

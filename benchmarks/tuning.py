@@ -4,7 +4,7 @@
 
 For each mechanism: 16 training plants (``jaxmech.paper.robustness_spread``: masses ±20 %,
 Coulomb μ ∈ [0, 0.5] on every slider, seed 0), the controller on the nominal model, the step
-``jaxmech.paper.ROBUST_DT``, the values of ``--tune`` (default 33: Λ(θ), ᾱ(θ) and ε(θ) as
+``jaxmech.paper.RK4_DT``, the values of ``--tune`` (default 33: Λ(θ), ᾱ(θ) and ε(θ) as
 8-coefficient cubic B-spline schedules over the crank angle, a reference shaped by 8 knot weights
 over a tuned move time), one loss (``--objective``, default the ITSE with a torque-limit penalty
 at the paper gains' peak) under the tuner's default surrogate (:data:`tuning.DEFAULT_SURROGATE`:
@@ -72,7 +72,7 @@ def problem(name, args):
     """The loss (value, batched, value-and-gradient) and what the validation needs, for one mechanism."""
     mech = jm.mechanism(name)
     geo = mech.geometry
-    dt = paper.ROBUST_DT[name]
+    dt = paper.RK4_DT[name]
     ref = paper.reference(mech)
     spread = paper.robustness_spread(mech)
     names = tuple(n.strip() for n in args.tune.split(","))

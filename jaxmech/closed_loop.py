@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _linalg
-from .control import REGRESSORS, Gains, as_matrix, control, switch
+from .control import REGRESSORS, Gains, as_matrix, control, held_sat, switch
 from .dynamics import _rows, applied_force, friction_loop, solve_loads
 from .kinematics import ManifoldKinematics, manifold_kinematics, slider_positions
 from .lean import Force, PlantResponse, body_sums, force, quadratic
@@ -46,7 +46,7 @@ from .terms import accelerations, model_terms
 DERIVATIONS = ("lean", "array")
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["plant", "controller", "gains", "reference", "loads"],
+@partial(jax.tree_util.register_dataclass, data_fields=["plant", "controller", "gains", "reference", "loads", "regime"],
          meta_fields=["regressor", "switching", "shared_kinematics", "derivation"])
 @dataclass(frozen=True)
 class ClosedLoop:
@@ -63,6 +63,9 @@ class ClosedLoop:
             masses, inertias and ``g``), so the two share their kinematics; static.  Set it only where
             :func:`~jaxmech.kinematics.same_kinematics` says so (``simulate`` does); ``False`` is always right.
         derivation: ``"lean"`` (default) or ``"array"`` (see the module docstring); static.
+        regime: ``None`` (the law as given), or the piece of ``sat``'s boundary layer the law is held in
+            (:func:`~jaxmech.control.held_sat`: −1, +1 saturated, 0 linear beyond the edges too): the smooth
+            extension of one piece, which :func:`jaxmech.integrators.exprb43_sat` steps; a traced scalar.
     """
 
     plant: Mechanism
@@ -74,6 +77,7 @@ class ClosedLoop:
     switching: str = "sat"
     shared_kinematics: bool = False
     derivation: str = "lean"
+    regime: jax.Array | None = None
 
     @property
     def model(self) -> Mechanism:
@@ -106,7 +110,7 @@ def _evaluate_array(system: ClosedLoop, t, q, qd):
     terms_c = terms if system.controller is None else model_terms(system.controller, q, qd)
     known = loads.slider_force if loads is not None else 0.0
     ctrl = control(system.model, terms_c, system.gains, q, qd, q_d, qd_d, qdd_d, lam_d, known, system.regressor,
-                   system.switching)
+                   system.switching, system.regime)
     G0 = ctrl.U_m
     if loads is not None and plant.geometry.sliders:
         G0 = G0 + applied_force(plant, terms.Q, loads.slider_force)
@@ -190,7 +194,9 @@ def _evaluate_lean(system: ClosedLoop, t, q, qd, kin_pair=None):
     # the control law (Eq. 15) on the controller's model
     law = _law_inputs(system, t, q, qd, kin_c, sums_c)
     q_d, lam_d, s1, Y1, LtY1, sigma = law.q_d, law.lam_d, law.s1, law.Y1, law.LtY1, law.sigma
-    phi = -value_at(gains.alpha_bar, q) * switch(system.switching, sigma / value_at(gains.eps, q))
+    x = sigma / value_at(gains.eps, q)
+    phi = -value_at(gains.alpha_bar, q) * (switch(system.switching, x) if system.regime is None
+                                           else held_sat(system.regime, x))
     U_m = Y1 * phi - kin_c.L @ s1
     known_load = loads is not None and bool(ns)
     if known_load:

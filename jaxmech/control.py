@@ -105,6 +105,13 @@ def _log_cosh(y):
     return a + jnp.log1p(jnp.exp(-2.0 * a))  # log cosh y + log 2, overflow-free
 
 
+def held_sat(regime, x):
+    """``sat`` held in one of its pieces: ``regime`` −1 or +1 gives that saturated value, 0 the linear part ``x``,
+    beyond the layer's edges too — the smooth extension of the piece a state is in, which
+    :func:`jaxmech.integrators.exprb43_sat` steps to locate where the piece ends (``regime`` may be traced)."""
+    return jnp.where(regime == 0, x, jnp.asarray(regime, x.dtype))
+
+
 def switch(name: str, x):
     """``sgn``, ``sat`` (clip to [−1, 1]), ``tanh`` or ``softsat`` of ``x`` (already divided by ε).
 
@@ -119,8 +126,6 @@ def switch(name: str, x):
         return jnp.tanh(x)
     if name in ("sat_layer", "tanh_layer", "softsat_layer"):
         return _layer_slope(switch(name[:-6], x), x)
-    if name == "sat_flat":  # sat's value with the slope 0 of its saturated parts (jaxmech.stability.saturated_linearization)
-        return jax.lax.stop_gradient(jnp.clip(x, -1.0, 1.0))
 
     if name == "softsat":
         b = SOFTSAT_SHARPNESS
@@ -151,6 +156,7 @@ def control(
     slider_force,
     regressor: str = "reference",
     switching: str = "sat",
+    regime=None,
 ) -> ControlOutput:
     """Evaluate the SMC law at one state with the controller's model (Eq. 15).
 
@@ -173,7 +179,8 @@ def control(
         raise ValueError(unknown_name("regressor", regressor, REGRESSORS))
     Y1 = (terms.M @ terms.L @ a + N1 @ v + terms.gravity) / gains.alpha
     sigma = s1 @ (terms.L.T @ Y1)
-    phi = -value_at(gains.alpha_bar, q) * switch(switching, sigma / value_at(gains.eps, q))
+    x = sigma / value_at(gains.eps, q)
+    phi = -value_at(gains.alpha_bar, q) * (switch(switching, x) if regime is None else held_sat(regime, x))
     QA = applied_force(controller, terms.Q, slider_force) if controller.geometry.sliders else jnp.zeros_like(Y1)
     U_m = Y1 * phi - terms.L @ s1 - QA
     m = controller.m

@@ -142,19 +142,16 @@ class RHS:
     Jacobian of the paper's mechanisms, against about 10 for AD through the fused right-hand side).
 
     ``switch_argument(t, q, q̇)`` (optional): the argument ``σ/ε`` of the law's ``sat``, whose edges ``±1``
-    are where the right-hand side has its kinks; ``layer_linearize`` (optional): :meth:`linearize` with the
-    switching at its boundary-layer slope (:func:`jaxmech.stability.layer_linearization`);
-    ``saturated_linearize`` (optional): with ``sat`` at its saturated slope 0
-    (:func:`jaxmech.stability.saturated_linearization`).  With all three, :func:`exprb43_sat` splits a step
-    at the layer's edge.
+    are where the right-hand side has its kinks; ``piece(regime)`` (optional): the :class:`RHS` of the law held in
+    one piece of ``sat`` (``regime`` −1, +1: saturated, 0: linear, :func:`jaxmech.control.held_sat`), smooth
+    across the edges.  With both, :func:`exprb43_sat` splits a step at the layer's edge.
     """
 
-    def __init__(self, f, linearize, switch_argument=None, layer_linearize=None, saturated_linearize=None):
+    def __init__(self, f, linearize, switch_argument=None, piece=None):
         self.f = f
         self.linearize = linearize
         self.switch_argument = switch_argument
-        self.layer_linearize = layer_linearize
-        self.saturated_linearize = saturated_linearize
+        self.piece = piece
 
     def __call__(self, t, q, v):
         return self.f(t, q, v)
@@ -511,7 +508,7 @@ def _secant(lo, glo, hi, ghi):
 MAX_EDGES = 4
 """Edges of ``sat``'s layer :func:`exprb43_sat` locates in one step (the last piece goes on from there)."""
 
-EDGE_ITERATIONS = 4
+EDGE_ITERATIONS = 6
 """Illinois (regula falsi) iterations that place a split at the layer's edge, each one partial step."""
 
 
@@ -541,16 +538,15 @@ def exprb43_sat(f, t, x, dt):
     one, and a step in which no lane crosses costs the plain step alone).
     """
     arg = getattr(f, "switch_argument", None)
-    layer_lin = getattr(f, "layer_linearize", None)
-    flat_lin = getattr(f, "saturated_linearize", None)
-    if arg is None or layer_lin is None or flat_lin is None:
+    piece = getattr(f, "piece", None)
+    if arg is None or piece is None:
         return exprb43(f, t, x, dt)
     step_from = exprb43.from_linearization
     q, v = x
     dtype = q.dtype
 
-    def plain(ta, xa, h, lin, r_a, n):  # the plain step over the rest, and whether it crosses an edge to place
-        end = step_from(f, lin, ta, xa, h)
+    def plain(ta, xa, h, lin, r_a, n):  # the piece's step over the rest, and whether it crosses an edge to place
+        end = step_from(piece(r_a), lin, ta, xa, h)
         s_end = arg(ta + h, *end)
         r1 = _layer_regime(s_end)
         return end, s_end, r1, (r1 != r_a) & (n < MAX_EDGES)
@@ -560,36 +556,42 @@ def exprb43_sat(f, t, x, dt):
 
     def body(state):
         ta, xa, h, lin, r_a, s_a, n, _, s_end, r1, _ = state
+        f_a = piece(r_a)
         edge = jnp.where(r_a != 0, r_a, r1)
 
-        def g(u):  # σ/ε − edge at the end of the partial step of a fraction u of the rest
-            y = step_from(f, lin, ta, xa, u * h)
-            return arg(ta + u * h, *y) - edge
+        def distance_and_slope(tu, y, acc):  # σ/ε − edge, and h d(σ/ε)/dt along the piece's vector field
+            s, ds = jax.jvp(arg, (tu, *y), (jnp.ones_like(tu), y[1], acc))
+            return s - edge, h * ds
 
-        def illinois(_, c):
-            lo, glo, hi, ghi, side = c
-            u = _secant(lo, glo, hi, ghi)
-            gu = g(u)
-            left = jnp.sign(gu) == jnp.sign(glo)  # the root is in [u, hi]
-            lo, glo = jnp.where(left, u, lo), jnp.where(left, gu, jnp.where(side == 1, 0.5 * glo, glo))
-            hi, ghi = jnp.where(left, hi, u), jnp.where(left, jnp.where(side == -1, 0.5 * ghi, ghi), gu)
-            return lo, glo, hi, ghi, jnp.where(left, -1, 1)
+        def g(u):  # the piece's partial step of a fraction u of the rest, and the distance and slope there
+            tu = ta + u * h
+            y = step_from(f_a, lin, ta, xa, u * h)
+            return (y, *distance_and_slope(tu, y, f_a(tu, *y)))
 
-        # Illinois on the fraction u ∈ [0, 1]: g at the start and at the plain end are of opposite signs
-        lo, glo, hi, ghi, _ = jax.lax.fori_loop(
-            0, EDGE_ITERATIONS, illinois, (jnp.zeros((), dtype), s_a - edge, jnp.ones((), dtype), s_end - edge, 0))
-        h1 = _secant(lo, glo, hi, ghi) * h
-        ye = step_from(f, lin, ta, xa, h1)
+        def newton(_, c):  # safeguarded: a step outside the bracket [lo, hi] (a sign change of g) bisects it
+            lo, hi, u, y, gu, dgu = c
+            un = u - gu / jnp.where(dgu != 0, dgu, 1.0)
+            un = jnp.where((un > lo) & (un < hi) & (dgu != 0), un, 0.5 * (lo + hi))
+            yn, gn, dgn = g(un)
+            right = jnp.sign(gn) == jnp.sign(g_lo)  # the root is in [un, hi]
+            return jnp.where(right, un, lo), jnp.where(right, hi, un), un, yn, gn, dgn
+
+        # Newton on the fraction u ∈ [0, 1] from the piece's start (g at u = 0 and at the plain end are of
+        # opposite signs); from the left it follows the layer's exponential approach to the edge
+        g_lo, dg_lo = distance_and_slope(ta, xa, lin.f)
+        zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+        _, _, u, ye, _, _ = jax.lax.fori_loop(0, EDGE_ITERATIONS, newton, (zero, one, zero, xa, g_lo, dg_lo))
+        h1 = u * h
         te = ta + h1
         r_new = jnp.where(r_a != 0, 0.0, r1).astype(dtype)  # entering the layer, or leaving it through r1
-        lin_e = jax.lax.cond(r_new == 0, lambda y: layer_lin(te, *y), lambda y: flat_lin(te, *y), ye)
+        lin_e = piece(r_new).linearize(te, *ye)
         return (te, ye, h - h1, lin_e, r_new, edge.astype(dtype), n + 1, *plain(te, ye, h - h1, lin_e, r_new, n + 1))
 
     t = jnp.asarray(t, dtype)
     dt = jnp.asarray(dt, dtype)
-    lin = linearize(f, t, q, v)
     x_arg = arg(t, q, v)
     r0 = _layer_regime(x_arg)
+    lin = piece(r0).linearize(t, q, v)
     n0 = jnp.zeros((), jnp.int32)
     init = (t, (q, v), dt, lin, r0, x_arg, n0, *plain(t, (q, v), dt, lin, r0, n0))
     return jax.lax.while_loop(cond, body, init)[7]
@@ -611,7 +613,12 @@ EVALUATIONS = {"rk4": 4, "rk4_scan": 4, "euler": 1, "semi_implicit_euler": 1, "h
 IMPLICIT = ("ros2", "rodas3", "rodas4", "exprb22", "exprb32", "exprb43", "exprb43_sat")
 """The methods that linearise ``f`` each step (and are stable for every decaying linear mode)."""
 SPLIT_AT_LAYER = ("exprb43_sat",)
-"""The methods that read ``σ/ε`` and the layer linearisation from an :class:`RHS` (the rollout passes them for ``sat``)."""
+"""The methods that read ``σ/ε`` and the law held in each piece of ``sat`` from an :class:`RHS` (the rollout passes
+them for ``sat``)."""
+
+FORWARD_ONLY = SPLIT_AT_LAYER
+"""The methods only forward mode differentiates: the edge search is a ``lax.while_loop``, which has no reverse-mode
+rule (``jax.jvp`` goes through it, and through the Newton iterations that place an edge)."""
 
 STABILITY = {
     "euler": lambda z: 1.0 + z,

@@ -57,12 +57,20 @@ THIN_LAYER_DT = 2e-4
 dt ≤ 0.88 ms, so the mechanism's 1 ms is beyond RK4's stability limit (the step check flags it); at 2e-4 s
 θ(t) is within 2e-9 rad of RK4 at 2e-5 s."""
 
-ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 1e-6, "toggle": 2e-4}
-"""RK4 step of the robustness and tuning runs [s]: one the step check accepts on every drawn plant.  The
-quick-return's heavier drawn plants (masses +20 %) have a layer mode of 1.39e6 1/s, beyond RK4 at 2 µs (the
-check flags them), so its robustness runs take 1 µs.  ``exprb43_sat`` does not hold there: with the nominal
-controller such a plant flies through the whole layer (σ/ε from +1 to −1) in about 1 µs, and at 1 ms (0.1 ms)
-it is 1.1e-3 (8.4e-5) rad off RK4 at 1 µs (``docs/integrators.md``)."""
+RK4_DT = {"slider_crank": 1e-3, "quick_return": 1e-6, "toggle": 2e-4}
+"""An RK4 step [s] the step check accepts on every drawn plant of the robustness study (the benchmarks' per-step
+costs and their RK4 tuning studies take it).  The quick-return's heavier drawn plants (masses
++20 %) have a layer mode of 1.39e6 1/s, beyond RK4 at 2 µs (the check flags them), so it takes 1 µs."""
+
+ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 2e-4}
+"""Step of the robustness and tuning runs [s] with each mechanism's :data:`ROBUST_INTEGRATOR` (their figures and the
+tuned losses are checked at a quarter of it)."""
+
+ROBUST_INTEGRATOR = {"slider_crank": "rk4", "quick_return": "exprb43_sat", "toggle": "rk4"}
+"""Integrator of the robustness and tuning runs at :data:`ROBUST_DT`.  The quick-return takes ``exprb43_sat`` at 1 ms, as its
+reproduced case does: on 16 drawn plants (masses ±20 %, μ ∈ [0, 0.5]) its θ(t) is within 2.4e-6 rad of RK4 at
+0.5 µs (median 1.2e-7), and within 4.3e-8 rad at 0.1 ms, where RK4 at 1 µs is 1.5e-7 rad off
+(``docs/integrators.md``)."""
 
 MASS_SPREAD = 0.2
 """Relative spread of every body mass in the robustness study (uniform, ±20 %)."""

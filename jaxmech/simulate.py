@@ -10,6 +10,7 @@ is traced, so new values do not retrace, and the whole call composes with ``vmap
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import cache, partial
@@ -133,21 +134,24 @@ def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every
     rhs = maybe_fused(acceleration)
     placed = maybe_fused(placement)
     observed = maybe_fused(observe)
-    if fuse:  # each stage's q̈ computed once (XLA would copy the fused arithmetic into every reader)
-        def f(t_, q_, qd_):
-            return materialised(rhs(system, t_, q_, qd_))
-    else:
-        def f(t_, q_, qd_):
-            return rhs(system, t_, q_, qd_)
+
+    def rhs_of(loop):
+        if fuse:  # each stage's q̈ computed once (XLA would copy the fused arithmetic into every reader)
+            return lambda t_, q_, qd_: materialised(rhs(loop, t_, q_, qd_))
+        return lambda t_, q_, qd_: rhs(loop, t_, q_, qd_)
+
+    f = rhs_of(system)
     linearized = maybe_fused(stability.linearization)  # the implicit steps' Jacobian
     if integrator in integrators.IMPLICIT:  # they linearise f every step: from one fused program
         kink = {}
         if integrator in integrators.SPLIT_AT_LAYER and system.switching == "sat":  # σ/ε locates the layer's edges
-            arg, layer_lin = maybe_fused(switch_argument), maybe_fused(stability.layer_linearization)
-            flat_lin = maybe_fused(stability.saturated_linearization)
-            kink = dict(switch_argument=lambda t_, q_, qd_: arg(system, t_, q_, qd_),
-                        layer_linearize=lambda t_, q_, qd_: layer_lin(system, t_, q_, qd_),
-                        saturated_linearize=lambda t_, q_, qd_: flat_lin(system, t_, q_, qd_))
+            arg = maybe_fused(switch_argument)
+
+            def piece(regime):  # the law held in one piece of sat: smooth across the edges
+                held = dataclasses.replace(system, regime=regime)
+                return integrators.RHS(rhs_of(held), lambda t_, q_, qd_: linearized(held, t_, q_, qd_))
+
+            kink = dict(switch_argument=lambda t_, q_, qd_: arg(system, t_, q_, qd_), piece=piece)
         f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_), **kink)
     check_step = step_check and integrator not in integrators.IMPLICIT  # those are stable on every decaying mode
     no_check = stability.no_check(q0)

@@ -182,14 +182,6 @@ def layer_linearization(system: ClosedLoop, t, q, qd) -> integrators.Linearizati
     return linearization(system, t, q, qd)
 
 
-def saturated_linearization(system: ClosedLoop, t, q, qd) -> integrators.Linearization:
-    """:func:`linearization` with ``sat`` at the slope 0 of its saturated parts wherever the state is: the
-    linearisation of a piece that leaves the layer (:func:`jaxmech.integrators.exprb43_sat` at the layer's edge)."""
-    if system.switching == "sat":
-        system = dataclasses.replace(system, switching="sat_flat")
-    return linearization(system, t, q, qd)
-
-
 PATH_POINTS = 33
 PATH_TIMES = 17
 

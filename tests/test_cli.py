@@ -59,6 +59,8 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["montecarlo", "slider_crank", "--spread", "mB=0.2", "--friction", "0.5:0.1"], "must have lo <= hi"),
         (["tune", "slider_crank", "--steps", "-3"], "steps=-3 must be a non-negative integer"),
         (["tune", "slider_crank", "--tune", "Lambda,nosuchgain"], "unknown gain 'nosuchgain'"),
+        (["tune", "quick_return", "--integrator", "exprb43_sat", "--mode", "reverse"],
+         "mode='reverse' cannot differentiate integrator='exprb43_sat'"),
         (["tune", "slider_crank", "--tune", "Lamda"], "did you mean 'Lambda'?"),
         (["tune", "slider_crank", "--objective", "fastest"], "unknown objective 'fastest'"),
         (["tune", "slider_crank", "--robust", "--validation", "0"], "--validation=0 must be >= 1"),
@@ -191,11 +193,10 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
     tuned = tmp_path / "tuned"
     for name in ("slider_crank", "quick_return", "toggle"):  # gains as `jaxmech tune MECH --out tuned/MECH` writes them
         (tuned / name).mkdir(parents=True)
-        # ε/ᾱ = 0.083, wider than the paper's 0.05: with Λ = 5.5 the quick-return's robustness runs (RK4, 1 µs) stay
-        # resolved (ε/ᾱ = 0.05 there needs 0.5 µs, and its check 0.125 µs: beyond MAX_STEPS)
+        # ε/ᾱ = 0.083, wider than the paper's 0.05, and Λ = 5.5: gains that differ from the paper's in every value
         (tuned / name / "gains.json").write_text(json.dumps({"Lambda": 5.5, "K": 30.0, "eps": 0.1, "alpha_bar": 1.2,
                                                              "alpha": 1.0}))
-    # two draws: the quick-return's robustness runs (1 µs) and their checks at dt/4 dominate this test.  In-process
+    # two draws: the robustness runs and their checks at dt/4 compile once per mechanism.  In-process
     # (the command line's own process is tested by test_help_explains_units): no second start-up of jax
     rc = main(["reproduce", "--out", str(out), "--draws", "2", "--tuned", str(tuned)])
     err = capsys.readouterr().err

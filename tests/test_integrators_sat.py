@@ -47,17 +47,17 @@ LAYER = 0.02  # the toy with a layer a 1 ms step can enter: a step moves v by G 
 
 
 def _toy_with_layer():
-    """v̇ = −G sat(v/LAYER) with what the rollout gives exprb43_sat for ``sat``: σ/ε and the linearisations at each
-    slope."""
+    """v̇ = −G sat(v/LAYER) with what the rollout gives exprb43_sat for ``sat``: σ/ε and the law held in each piece of
+    sat (saturated at ±1, linear beyond the edges)."""
     plain = _toy(LAYER)
-    f = plain.f
 
-    def at_slope(slope):
-        return lambda t, q, v: integrators.Linearization(f(t, q, v), jnp.zeros((1, 1)),
-                                                         jnp.full((1, 1), -G * slope / LAYER), jnp.zeros(1))
+    def piece(regime):
+        def f(t, q, v):
+            return -G * jnp.where(regime == 0, v / LAYER, regime)
 
-    return integrators.RHS(f, plain.linearize, switch_argument=lambda t, q, v: v[0] / LAYER,
-                           layer_linearize=at_slope(1.0), saturated_linearize=at_slope(0.0))
+        return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v))
+
+    return integrators.RHS(plain.f, plain.linearize, switch_argument=lambda t, q, v: v[0] / LAYER, piece=piece)
 
 
 def _exact(v0, t):
@@ -88,11 +88,48 @@ def test_split_step_is_exact_on_the_toy_layer_and_each_lane_of_a_batch_is_its_ow
     one = jax.jit(lane)  # one compilation for the three single runs
     single = [np.asarray(one(v0)) for v0 in v0s]
     for v0, run in zip(v0s, single):
-        # measured: 1.4e-9 relative at most, the edge placed by EDGE_ITERATIONS = 4 Illinois iterations
+        # measured: 1.4e-9 relative at most (EDGE_ITERATIONS Newton iterations place the edge)
         np.testing.assert_allclose(run, _exact(v0, t), rtol=1e-8, atol=1e-12 * v0)
     assert np.abs(_run(integrators.exprb43, rhs, v0s[1]) - _exact(v0s[1], t)).max() > 1e-6
     batched = np.asarray(jax.jit(jax.vmap(lane))(jnp.asarray(v0s)))
     np.testing.assert_allclose(batched, np.stack(single), rtol=1e-14, atol=1e-20)
+
+
+def test_a_step_that_jumps_the_whole_layer_is_split():
+    """A 1 ms step that would cross the whole layer (ε = 1e-4, G dt = 100 ε, from v = 23.5 ε): held in its saturated
+    piece the step ends beyond the far edge, so the entry is placed and the step is exact.  With the closed loop's
+    own sat in its stages the plain step ends back above the layer (56.8 ε) and hides the crossing."""
+    v0 = 23.5 * EPS
+
+    def piece(regime):
+        def f(t, q, v):
+            return -G * jnp.where(regime == 0, v / EPS, regime)
+
+        return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v))
+
+    plain = _toy()
+    rhs = integrators.RHS(plain.f, plain.linearize, switch_argument=lambda t, q, v: v[0] / EPS, piece=piece)
+    q, v = jax.jit(lambda: integrators.exprb43_sat(rhs, 0.0, (jnp.zeros(1), jnp.full(1, v0)), DT))()
+    t1 = (v0 - EPS) / G  # the entry; then v = ε exp(−G (t − t1)/ε), gone within the step
+    q_exact = v0 * t1 - 0.5 * G * t1**2 + EPS**2 / G * (1 - np.exp(-G * (DT - t1) / EPS))
+    np.testing.assert_allclose(float(q[0]), q_exact, rtol=1e-12)
+    assert abs(float(v[0])) < 1e-9 * EPS
+    _, v_plain = jax.jit(lambda: integrators.exprb43(plain, 0.0, (jnp.zeros(1), jnp.full(1, v0)), DT))()
+    assert float(v_plain[0]) > EPS  # the plain step stays above the layer
+
+
+def test_heavy_quick_return_plant_flies_through_the_layer_at_1ms():
+    """The quick-return with every mass +20 % under the nominal controller crosses the whole layer in about 2 µs at
+    t = 0.437 s and twice more by 0.56 s: exprb43_sat at 1 ms within 1e-6 rad of RK4 at 1 µs over 0.6 s (measured
+    1.3e-7 rad against RK4 at 0.5 µs, from which RK4 at 1 µs is 1.6e-7; 1.1e-3 rad when the partial steps saw the
+    kink of sat, docs/integrators.md)."""
+    nominal = jm.mechanism("quick_return")
+    heavy = nominal.with_params(**{k: 1.2 * nominal.params[k] for k in nominal.geometry.masses})
+    ref = paper.reference(nominal)
+    run = lambda integrator, dt: np.asarray(jm.simulate(  # noqa: E731
+        heavy, paper.GAINS, ref, t_final=0.6, dt=dt, controller=nominal, save_every=round(5e-3 / dt),
+        integrator=integrator, step_check=False).q[:, 0])
+    assert np.abs(run("exprb43_sat", 1e-3) - run("rk4", 1e-6)).max() < 1e-6
 
 
 def test_quick_return_at_1ms_against_rk4_at_1us():

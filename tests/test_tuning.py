@@ -211,6 +211,8 @@ def test_non_finite_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     (dict(bounds={"eps": (0.0, 1.0)}), "lower bound 0.0 must be > 0"),
     (dict(risk="worst"), "unknown risk 'worst'"),
     (dict(mode="sideways"), "unknown mode"),
+    (dict(integrator="rk5"), "unknown integrator 'rk5'"),
+    (dict(integrator="exprb43_sat", mode="reverse"), "mode='reverse' cannot differentiate integrator='exprb43_sat'"),
 ])
 def test_bad_tuning_input(kwargs, match):
     with pytest.raises(ValueError, match=match):

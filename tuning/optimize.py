@@ -99,7 +99,8 @@ def training_plants(mech, spread, n, seed) -> dict:
 
 def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None, t_final=2.0, dt=1e-3, save_dt=0.005,
               risk="mean", cvar_alpha=0.2, friction=False, checkpoint=False, switching="sat",
-              surrogate: Surrogate | None = None, move_time=None, with_status=False, floor_dt=None, plants=None):
+              surrogate: Surrogate | None = None, move_time=None, with_status=False, floor_dt=None, plants=None,
+              integrator="rk4"):
     """``z -> loss`` (a scalar) and ``z -> per-sample losses``, pure and differentiable.
 
     ``z`` holds ``names`` in the unconstrained space of :mod:`tuning.params`; the other gains
@@ -115,7 +116,8 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
     :class:`jaxmech.Status` codes of the runs (the largest over smoothing samples).  ``floor_dt``
     (default ``dt``): the step the surrogate's ``ε`` floor is computed for, so that a run at a finer
     ``dt`` can check the same law.  ``plants`` (default: all): only the first ``plants`` of ``draws``
-    count (the rest pad a sharded batch to a multiple of the device count).
+    count (the rest pad a sharded batch to a multiple of the device count).  ``integrator``: the rollouts' (a name
+    in :data:`jaxmech.integrators.INTEGRATORS`; :meth:`Surrogate.floor` says which floor it gets).
     """
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0 if q0 is None else q0, float))
     save_every = jm.save_stride(t_final, dt, save_dt)
@@ -127,12 +129,14 @@ def make_loss(mech, objective, reference, names, bounds, base, draws, *, q0=None
     def one(gains, ref, p, mu):
         loads = jm.Loads(coulomb=mu) if friction else None
         traj = jm.simulate(mech.with_params(**p), gains, ref, q0, jnp.zeros_like(q0), t_final, dt, controller=mech,
-                           save_every=save_every, loads=loads, switching=law, checkpoint=checkpoint)
+                           save_every=save_every, loads=loads, switching=law, checkpoint=checkpoint,
+                           integrator=integrator)
         return objective(traj), traj.status
 
     def unsmoothed(z, widen, batch):
         ref = gainparams.to_reference(z, names, bounds, reference, q0, move_time)
-        g = gainparams.to_gains(z, names, bounds, base, domain, sur.floor(mech, ref, dt if floor_dt is None else floor_dt))
+        rho = sur.floor(mech, ref, dt if floor_dt is None else floor_dt, integrator)
+        g = gainparams.to_gains(z, names, bounds, base, domain, rho)
         g = g if widen is None else widened(g, widen)
         return jax.vmap(lambda p, mu: one(g, ref, p, mu))(batch["params"], batch["mu"])
 
@@ -245,7 +249,7 @@ def _load(path, config, opt_state_template):
     return jnp.asarray(ck["z"]), jax.tree_util.tree_unflatten(treedef, leaves), ck["step"], ck["history"]
 
 
-def check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip):
+def check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip, integrator="rk4"):
     """Validate :func:`tune`'s options (``ValueError`` naming the bad one); return the bounds and the gradient mode."""
     bounds = gainparams.check(tuple(names), bounds)
     if risk not in ("mean", "cvar"):
@@ -260,7 +264,13 @@ def check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, m
         jm.montecarlo.validate_spread(spread, mech)
         if not (isinstance(batch, int) and batch >= 1):
             raise ValueError(f"batch={batch} must be a positive integer")
-    mode = ("forward" if gainparams.total_size(names) <= 8 else "reverse") if mode == "auto" else mode
+    if integrator not in jm.integrators.INTEGRATORS:
+        raise ValueError(unknown_name("integrator", integrator, tuple(jm.integrators.INTEGRATORS)))
+    forward_only = integrator in jm.integrators.FORWARD_ONLY
+    if mode == "reverse" and forward_only:
+        raise ValueError(f"mode='reverse' cannot differentiate integrator={integrator!r} (its edge search is a while "
+                         "loop, which has no reverse-mode rule): use mode='forward'")
+    mode = ("forward" if forward_only or gainparams.total_size(names) <= 8 else "reverse") if mode == "auto" else mode
     if sample_clip is not None and not (sample_clip > 0 and mode == "forward"):
         raise ValueError(f"sample_clip={sample_clip} must be > 0, with forward-mode gradients (mode={mode!r})")
     return bounds, mode
@@ -271,7 +281,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
          batch: int = 16, seed: int = 0, risk: str = "mean", cvar_alpha: float = 0.2, mode: str = "auto",
          t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
          progress: Callable[[dict], None] | None = None, move_time: float | None = None,
-         sample_clip: float | None = None, switching: str = "sat", surrogate: Surrogate | None = None) -> TuneResult:
+         sample_clip: float | None = None, switching: str = "sat", surrogate: Surrogate | None = None,
+         integrator: str = "rk4") -> TuneResult:
     """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax.
 
     ``progress`` is called with each step's history record (``step``, ``loss``, ``grad_norm``,
@@ -304,9 +315,13 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     ``g_{i−1}·(z_i − z_{i−1})`` (1 where the exact gradient describes the loss at the step's
     scale; ≤ 0 where it points the wrong way), ``history[i]["fell_fraction"]`` the fraction of
     the steps so far whose loss fell.
+
+    ``integrator`` steps every rollout (default RK4).  ``"exprb43_sat"`` follows a thin ``sat`` layer at long steps
+    (``docs/integrators.md``; no floor along the reference, :meth:`Surrogate.floor`); it takes forward-mode gradients
+    (``integrators.FORWARD_ONLY``).
     """
     names = tuple(names)
-    bounds, mode = check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip)
+    bounds, mode = check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip, integrator)
     init = init or jm.Gains()
     surrogate = DEFAULT_SURROGATE if surrogate is None else surrogate
     draws = training_plants(mech, spread, batch if spread is not None else 1, seed)
@@ -316,7 +331,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     loss, per_sample = make_loss(mech, objective, reference, names, bounds, init, draws, t_final=t_final, dt=dt,
                                  risk=risk, cvar_alpha=cvar_alpha, friction=friction, checkpoint=(mode == "reverse"),
                                  switching=switching, surrogate=surrogate, move_time=move_time, with_status=True,
-                                 plants=n_plants)
+                                 plants=n_plants, integrator=integrator)
     # the jitted functions take the batch as an argument (a global array is no constant to close over)
     if sample_clip is None and mode == "forward":
         value_and_grad = jax.jit(lambda z, w, d: (lambda g, aux: (aux[0], g, 0, _not_ok(aux[1])))(
@@ -344,7 +359,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
               "names": list(names), "bounds": bounds, "init": init.as_dict(),
               "spread": asdict(spread) if spread is not None else None, "batch": batch, "seed": seed, "risk": risk,
               "cvar_alpha": cvar_alpha, "mode": mode, "t_final": t_final, "dt": dt, "move_time": move_time,
-              "sample_clip": sample_clip, "switching": switching, "surrogate": asdict(surrogate)}
+              "sample_clip": sample_clip, "switching": switching, "surrogate": asdict(surrogate), "integrator": integrator}
     config = json.loads(json.dumps(config, default=str))
     distributed.check_same(config_hash(config), "tuning run")
     history, start = [], 0
@@ -414,11 +429,12 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         raise
     check_loss = functools.partial(make_loss, mech, objective, reference, names, bounds, init, draws, t_final=t_final,
                                    risk=risk, cvar_alpha=cvar_alpha, friction=friction, switching=switching,
-                                   surrogate=surrogate, move_time=move_time, with_status=True, plants=n_plants)
+                                   surrogate=surrogate, move_time=move_time, with_status=True, plants=n_plants,
+                                   integrator=integrator)
     best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated)
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
     best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
-    rho = surrogate.floor(mech, best_ref, dt)
+    rho = surrogate.floor(mech, best_ref, dt, integrator)
     rho = None if rho is None else float(rho)
     return TuneResult(gainparams.to_gains(best_z, names, bounds, init, schedule_domain(q0, reference), rho), init, history,
                       np.asarray(best_z), best_step, mode, best_ref, rho, step_check)

@@ -79,9 +79,11 @@ class Surrogate:
         """The same parameterisation (floors included) under the user's law: what validation runs."""
         return Surrogate(eps_floor=self.eps_floor, floor_reference=self.floor_reference, kappa=self.kappa)
 
-    def floor(self, mech, reference, dt):
-        """``ρ`` for a reference (``None`` without a floor); traced where the reference is."""
-        if not self.floor_reference:
+    def floor(self, mech, reference, dt, integrator="rk4"):
+        """``ρ`` for a reference (``None`` without a floor); traced where the reference is.  Under a linearly implicit
+        ``integrator`` (``jaxmech.integrators.IMPLICIT``, stable on every decaying mode) only ``eps_floor``: the floor
+        along the reference is what an explicit step resolves."""
+        if not self.floor_reference or integrator in jm.integrators.IMPLICIT:
             return self.eps_floor
         rho = reference_floor(mech, reference, dt, self.kappa)
         return rho if self.eps_floor is None else jnp.maximum(rho, self.eps_floor)

@@ -22,7 +22,8 @@ KEYS = {"settling_time_2pct": "settling 2 % of θ_d [s]", "settling_time_2pct_fi
         "force_error_final": "final ‖λ − λ_d‖ [N]"}
 
 
-def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0, dt=None, levels=2) -> dict:
+def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0, dt=None, levels=2,
+             integrator="rk4") -> dict:
     """``{label: MonteCarloResult}`` of each set of ``gains`` on the same ``n`` validation plants.
 
     A value of ``gains`` is a :class:`jaxmech.Gains` (run with ``reference``) or a pair
@@ -31,13 +32,15 @@ def held_out(mech, gains: dict, spread, reference, *, n=64, seed=1, t_final=2.0,
     quarter of its step; while some plant's figures disagree (or its run at ``dt`` is not ok) the
     quarter step becomes the study's, at most ``levels`` times.  ``summary["step_check"]`` is the
     check of every plant; ``summary["refined"]`` the p95 of each figure of :data:`KEYS` at the quarter step.
+    Every run takes ``integrator``.
     """
     runs = {}
     for label, g in gains.items():
         g, ref = g if isinstance(g, tuple) else (g, reference)
-        run = lambda h: jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=h, step_check=0)  # noqa: E731
-        h = dt if dt is not None else jm.suggested_dt(mech, mech.geometry.q0, ref.q_end, gains=g, reference=ref,
-                                                        t_final=t_final)
+        run = lambda h: jm.monte_carlo(mech, g, ref, spread, n, seed=seed, t_final=t_final, dt=h,  # noqa: E731
+                                       integrator=integrator, step_check=0)
+        h = dt if dt is not None else jm.suggested_dt(mech, mech.geometry.q0, ref.q_end, integrator, gains=g,
+                                                        reference=ref, t_final=t_final)
         coarse = run(h)
         for level in range(levels + 1):
             fine = run(h / jm.convergence.REFINE)

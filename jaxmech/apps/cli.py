@@ -252,7 +252,10 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--lambda-d", type=_floats, default=paper.LAMBDA_D,
                     help=f"λ_d [N] (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     mc.add_argument("--t-final", type=float, default=paper.T_FINAL, help=f"horizon [s] (default {paper.T_FINAL:g})")
-    mc.add_argument("--dt", type=float, default=None, help="fixed RK4 step [s] (default: as for simulate)")
+    mc.add_argument("--dt", type=float, default=None, help="fixed step [s] (default: as for simulate)")
+    mc.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4",
+                    help="fixed-step integrator (default rk4); exprb43_sat follows a stiff boundary layer at 1 ms (the "
+                         "quick-return's robustness runs, docs/integrators.md)")
     mc.add_argument("--chunk", type=int, default=None, help="samples per chunk (default: from --memory-mb)")
     mc.add_argument("--memory-mb", type=float, default=256.0, help="memory budget per chunk [MiB] (default 256)")
     mc.add_argument("--step-check", type=int, default=16, metavar="N",
@@ -313,7 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--lambda-d", type=_floats, default=paper.LAMBDA_D,
                     help=f"λ_d [N] of the set-point (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     tu.add_argument("--t-final", type=float, default=paper.T_FINAL, help=f"horizon [s] (default {paper.T_FINAL:g})")
-    tu.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: as for simulate)")
+    tu.add_argument("--dt", type=float, default=None, help="fixed step [s] (default: as for simulate)")
+    tu.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4",
+                    help="fixed-step integrator of every run (default rk4); exprb43_sat follows a stiff boundary layer at "
+                         "1 ms, with forward-mode gradients (e.g. the quick-return: --integrator exprb43_sat --dt 1e-3)")
     tu.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
     tu.add_argument("--compare", action="store_true",
                     help="also run random search and Nelder-Mead on the same loss with the same budget in rollouts, "
@@ -629,14 +635,16 @@ def _cmd_montecarlo(args) -> int:
     _check_lambda_d(args.lambda_d, mech)
     gains = _gains(args)
     check_gains(gains, mech)
-    dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, gains=gains)
+    dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, args.integrator, args.t_final, gains=gains)
     out = _shared_output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
     processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
-    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s){processes}, dt = {dt:g} s ...",
+    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s){processes}, dt = {dt:g} s "
+          f"({args.integrator}) ...",
           file=sys.stderr)
     result = monte_carlo(mech, gains, setpoint(geo.q_target, args.lambda_d), spread, args.n, args.seed,
-                         t_final=args.t_final, dt=dt, chunk_size=args.chunk, memory_mb=args.memory_mb, out_dir=out,
+                         t_final=args.t_final, dt=dt, integrator=args.integrator, chunk_size=args.chunk,
+                         memory_mb=args.memory_mb, out_dir=out,
                          progress=ProgressBar("samples"), step_check=args.step_check)
     s = result.summary
     if jax.process_index() != 0:  # process 0 writes every file
@@ -646,7 +654,7 @@ def _cmd_montecarlo(args) -> int:
               theta=result.theta, tau=result.tau, lam=result.lam,
               **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
     write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100], "dt": dt,
-                                      "devices": len(jax.devices()), "processes": jax.process_count()})
+                                      "integrator": args.integrator, "devices": len(jax.devices()), "processes": jax.process_count()})
     montecarlo_figures(out, result, geo.q_target[0], mech.name)
     st = s["metrics"]["settling_time_2pct_final"]
     pt = s["metrics"]["peak_torque"]
@@ -715,7 +723,7 @@ def _cmd_tune(args) -> int:
     names = tuple(n.strip() for n in (args.tune or default_names).split(",") if n.strip())
     spread = paper.robustness_spread(mech) if args.robust else None
     check_options(mech, names, None, args.steps, spread, args.batch, args.risk, args.cvar_alpha, args.mode,
-                  args.sample_clip)
+                  args.sample_clip, args.integrator)
     check_preset(args.objective)
     _positive(args.lr, "lr")
     _positive(args.clip, "clip")
@@ -724,8 +732,9 @@ def _cmd_tune(args) -> int:
         _at_least(args.compare_budget, "compare-budget", 1)
     if args.torque_limit is not None:
         _positive(args.torque_limit, "torque-limit")
-    dt, save_every = _step(mech, args.dt, geo.q0, geo.q_target, "rk4", args.t_final, paper.SAVE_DT)
-    before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every)
+    dt, save_every = _step(mech, args.dt, geo.q0, geo.q_target, args.integrator, args.t_final, paper.SAVE_DT)
+    before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every,
+                                                integrator=args.integrator)
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
     objective = Objective.preset(args.objective, torque_limit=limit)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
@@ -736,11 +745,13 @@ def _cmd_tune(args) -> int:
 
     result = tune(mech, objective, ref, names=names, steps=args.steps, optimizer=optimizer, spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
-                  dt=dt, out_dir=out, resume=args.resume, sample_clip=args.sample_clip, progress=print_tuning_step)
+                  dt=dt, out_dir=out, resume=args.resume, sample_clip=args.sample_clip, progress=print_tuning_step,
+                  integrator=args.integrator)
     g = result.gains
     gains = g.as_dict()
     # the reported figures at a step where they are converged (the tuned layer may need a finer one than training)
-    after, after_check = converged_simulation(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every)
+    after, after_check = converged_simulation(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every,
+                                              integrator=args.integrator)
     written = [out / "gains.json"]
     if writer:
         write_json(out / "gains.json", gains)
@@ -757,7 +768,8 @@ def _cmd_tune(args) -> int:
     if spread is not None:
         print(f"held-out validation: {args.validation} plants (seed 1), paper and tuned gains ...", file=sys.stderr)
         runs = validate.held_out(mech, {"paper gains": paper.GAINS, "tuned": (g, result.reference)}, spread, ref,
-                                 n=args.validation, seed=1, t_final=args.t_final, dt=min(before_check.dt, after_check.dt))
+                                 n=args.validation, seed=1, t_final=args.t_final, dt=min(before_check.dt, after_check.dt),
+                                 integrator=args.integrator)
         heldout = validate.compare(runs)
         if writer:
             heldout_figure(out / "heldout_envelope.png", runs, geo.q_target[0], f"{mech.name}, paper against tuned")
@@ -821,7 +833,7 @@ def _compare(mech, objective, ref, names, result, spread, args, dt, out):
     per_eval = int(draws["mu"].shape[0])
     loss, _ = make_loss(mech, objective, ref, names, bounds, result.initial, draws, t_final=args.t_final, dt=dt,
                         risk=args.risk, cvar_alpha=args.cvar_alpha, friction=spread is not None and spread.friction is not None,
-                        surrogate=DEFAULT_SURROGATE)  # the loss tune() descended
+                        surrogate=DEFAULT_SURROGATE, integrator=args.integrator)  # the loss tune() descended
     f = jax.jit(loss)
     budget_gradient = result.history[-1]["rollouts"] if result.history else per_eval
     budget = args.compare_budget or budget_gradient

@@ -45,7 +45,8 @@ CHOICES = {
            f"the toggle (its sliding mode decays at ~4000 1/s) and {paper.INTEGRATOR['quick_return']} at "
            f"{paper.DT['quick_return'] * 1e3:g} ms for the quick-return (its boundary layer's mode reaches 1.35e6 1/s: "
            "RK4 is stable only to 2.06 µs; the exponential step, split where σ/ε crosses the layer's edge, is within "
-           "7e-8 rad of RK4 at 0.5 µs).  The robustness and tuning runs take RK4 at the steps of jaxmech.paper.ROBUST_DT."),
+           "7e-8 rad of RK4 at 0.5 µs).  The robustness and tuning runs take the steps and integrators of "
+           "jaxmech.paper.ROBUST_DT and ROBUST_INTEGRATOR (the quick-return's the same as its case's)."),
     "friction": f"Toggle friction case: Coulomb μ = {paper.TOGGLE_FRICTION:g} on slider B (the paper's F_B), with the "
                 "normal force taken from the guide reaction of the constraint solution; the controller does not know it.",
 }
@@ -254,17 +255,19 @@ def _nan_for_none(stats: dict) -> dict:
 
 def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None):
     """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller, at
-    ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`)."""
+    ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) with :data:`jaxmech.paper.ROBUST_INTEGRATOR`."""
     mech = mechanism(name)
     return monte_carlo(mech, gains, paper.reference(mech), paper.robustness_spread(mech), draws, seed=0,
-                       t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT)
+                       t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT,
+                       integrator=paper.ROBUST_INTEGRATOR[name])
 
 
 def _robustness(draws: int, progress) -> dict:
     """The paper's "insensitive to parametric variation" with its gains (see :func:`_robust_study`)."""
     out = {}
     for name in PAPER_MECHANISMS:
-        progress(f"robustness: {draws} draws of {name} (masses ±20 %, μ ∈ [0, 0.5]), dt = {paper.ROBUST_DT[name]:g} s ...")
+        progress(f"robustness: {draws} draws of {name} (masses ±20 %, μ ∈ [0, 0.5]), dt = {paper.ROBUST_DT[name]:g} s "
+                 f"({paper.ROBUST_INTEGRATOR[name]}) ...")
         t0 = time.perf_counter()
         res = _robust_study(name, paper.GAINS, draws)
         s = res.summary["metrics"]
@@ -276,7 +279,7 @@ def _robustness(draws: int, progress) -> dict:
 
 
 TUNED_NAMES = ("Lambda", "K", "eps")
-TUNE_T_FINAL = 1.5  # past every paper gain's settling time; the tuning runs use paper.ROBUST_DT
+TUNE_T_FINAL = 1.5  # past every paper gain's settling time; the tuning runs use paper.ROBUST_DT and ROBUST_INTEGRATOR
 
 
 def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
@@ -292,9 +295,9 @@ def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
     mech, gains, traj = runs[name]
     objective = Objective.preset("paper", torque_limit=float(metrics.peak_torque(traj)))
     progress(f"tuning {name}: {tune_steps} Adam steps on the paper objective (nominal plant, {TUNE_T_FINAL:g} s at "
-             f"dt = {paper.ROBUST_DT[name]:g} s) ...")
+             f"dt = {paper.ROBUST_DT[name]:g} s, {paper.ROBUST_INTEGRATOR[name]}) ...")
     res = tune(mech, objective, paper.reference(mech), names=TUNED_NAMES, init=gains, steps=tune_steps,
-               t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name])
+               t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name], integrator=paper.ROBUST_INTEGRATOR[name])
     return res.gains, (f"best of {tune_steps} steps of `tuning.tune` (paper objective, torque limit = the paper gains' "
                        f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
 
