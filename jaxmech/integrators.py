@@ -499,17 +499,12 @@ def _layer_regime(x):
     return jnp.where(jnp.abs(x) < 1.0, jnp.zeros_like(x), jnp.sign(x))
 
 
-def _secant(lo, glo, hi, ghi):
-    """The root of the secant through ``(lo, glo)`` and ``(hi, ghi)``, kept within ``[lo, hi]``."""
-    den = jnp.where(ghi != glo, ghi - glo, 1.0)
-    return jnp.clip(lo - glo * (hi - lo) / den, lo, hi)
-
-
 MAX_EDGES = 4
 """Edges of ``sat``'s layer :func:`exprb43_sat` locates in one step (the last piece goes on from there)."""
 
 EDGE_ITERATIONS = 6
-"""Illinois (regula falsi) iterations that place a split at the layer's edge, each one partial step."""
+"""Newton iterations that place a split at the layer's edge, each one partial step, its right-hand side and a ``jvp``
+of ``σ/ε`` (from the piece's start, a step outside the bracket bisecting it)."""
 
 
 def exprb43_sat(f, t, x, dt):
@@ -522,20 +517,20 @@ def exprb43_sat(f, t, x, dt):
     quick-return, plain ``exprb43`` jumps across the whole layer (σ/ε from +72 to −4 in one 10 µs step,
     where the closed loop settles at −0.99999) and then drifts back slowly, 2.8e-2 rad off at 1 ms.
 
-    This step takes the plain ``exprb43`` step from the linearisation at its start; when ``σ/ε`` ends
-    in another regime (below, inside, above the layer) than the piece started in, it finds the
-    fraction ``θ`` of the step where ``σ/ε`` reaches the edge crossed (:data:`EDGE_ITERATIONS`
-    Illinois iterations on ``θ``, each a partial step from the same linearisation), steps there,
-    linearises again — with the layer's slope when the piece enters the layer, with the saturated
-    parts' slope 0 when it leaves (at the edge the plain linearisation could be either) — and repeats with the rest of the step, for up to
-    :data:`MAX_EDGES` edges (a run that flies through the layer in microseconds crosses two in one
-    step).  ``f`` must be an :class:`RHS` with ``switch_argument``, ``layer_linearize`` and
-    ``saturated_linearize`` (the rollout
-    of :func:`jaxmech.simulate` passes them for the ``sat`` law); for any other ``f`` it is :func:`exprb43`.
-    Cost: the plain step and ``σ/ε`` at its end (and at its start); per edge crossed, the partial
-    steps, one more linearisation and the rest of the step (a ``lax.while_loop`` entered only when
-    the plain step crosses an edge: under ``vmap`` its body runs for every lane while any lane has
-    one, and a step in which no lane crosses costs the plain step alone).
+    This step steps the law held in the piece of ``sat`` it starts in (:class:`RHS` ``piece``: saturated at
+    ±1, or linear beyond the edges too), from that piece's linearisation at its start, so that no stage
+    crosses the kink.  When ``σ/ε`` ends in another regime (below, inside, above the layer) than the piece
+    started in, it finds the fraction ``u`` of the step where ``σ/ε`` reaches the edge crossed
+    (:data:`EDGE_ITERATIONS` Newton iterations on ``u``, each a partial step of the piece from the same
+    linearisation; the slope from ``d(σ/ε)/dt`` along the piece's vector field), steps there, linearises the
+    piece entered and repeats with the rest of the step, for up to :data:`MAX_EDGES` edges (a run that flies
+    through the layer in microseconds crosses two in one step).  ``f`` must be an :class:`RHS` with
+    ``switch_argument`` and ``piece`` (the rollout of :func:`jaxmech.simulate` passes them for the ``sat``
+    law); for any other ``f`` it is :func:`exprb43`.  Cost: the plain step and ``σ/ε`` at its end (and at its
+    start); per edge crossed, the Newton iterations, one more linearisation and the rest of the step (a
+    ``lax.while_loop`` entered only when the step crosses an edge: under ``vmap`` its body runs for every
+    lane while any lane has one, and a step in which no lane crosses costs the plain step alone).  Forward
+    mode differentiates it; reverse mode has no rule for the loop (:data:`FORWARD_ONLY`).
     """
     arg = getattr(f, "switch_argument", None)
     piece = getattr(f, "piece", None)

@@ -44,8 +44,8 @@ DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 1e-4}
 """Step of the reproduced figures [s] with each mechanism's :data:`INTEGRATOR`, converged (``docs/parameters.md``:
 the error against a reference).  The quick-return's boundary layer at ε = 0.05 has a mode of up to 1.35e6 1/s
 on its move: RK4 is stable there only below 2.06e-6 s (``jaxmech.stability``; at 1e-4 s it was 1.5e-3 rad off),
-so the quick-return takes ``exprb43_sat`` at 1 ms (``docs/integrators.md``: θ within 7e-8 rad of RK4 at 0.5 µs
-over the 2 s, 8e-7 rad at the 0.25 ms of its dt/4 check; ``benchmarks/stiff_integrators.py --table``)."""
+so the quick-return takes ``exprb43_sat`` at 1 ms (``docs/integrators.md``: θ within 7.2e-9 rad of RK4 at 0.5 µs
+over the 2 s, 3.8e-11 rad at the 0.25 ms of its dt/4 check; ``benchmarks/stiff_integrators.py --table``)."""
 
 INTEGRATOR = {"slider_crank": "rk4", "quick_return": "exprb43_sat", "toggle": "rk4"}
 """Integrator of each mechanism's reproduced figures at :data:`DT`.  The toggle stays on RK4 at 0.1 ms: ``exprb43``

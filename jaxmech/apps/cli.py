@@ -319,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--dt", type=float, default=None, help="fixed step [s] (default: as for simulate)")
     tu.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4",
                     help="fixed-step integrator of every run (default rk4); exprb43_sat follows a stiff boundary layer at "
-                         "1 ms, with forward-mode gradients (e.g. the quick-return: --integrator exprb43_sat --dt 1e-3)")
+                         "1 ms, with forward-mode gradients (the nominal quick-return: --integrator exprb43_sat --dt 1e-3; "
+                         "with --robust and friction it compiles for many minutes)")
     tu.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
     tu.add_argument("--compare", action="store_true",
                     help="also run random search and Nelder-Mead on the same loss with the same budget in rollouts, "

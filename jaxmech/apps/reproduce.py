@@ -45,7 +45,7 @@ CHOICES = {
            f"the toggle (its sliding mode decays at ~4000 1/s) and {paper.INTEGRATOR['quick_return']} at "
            f"{paper.DT['quick_return'] * 1e3:g} ms for the quick-return (its boundary layer's mode reaches 1.35e6 1/s: "
            "RK4 is stable only to 2.06 µs; the exponential step, split where σ/ε crosses the layer's edge, is within "
-           "7e-8 rad of RK4 at 0.5 µs).  The robustness and tuning runs take the steps and integrators of "
+           "7e-9 rad of RK4 at 0.5 µs).  The robustness and tuning runs take the steps and integrators of "
            "jaxmech.paper.ROBUST_DT and ROBUST_INTEGRATOR (the quick-return's the same as its case's)."),
     "friction": f"Toggle friction case: Coulomb μ = {paper.TOGGLE_FRICTION:g} on slider B (the paper's F_B), with the "
                 "normal force taken from the guide reaction of the constraint solution; the controller does not know it.",
