@@ -550,7 +550,7 @@ def exprb43_sat(f, t, x, dt):
         return state[-1]
 
     def body(state):
-        ta, xa, h, lin, r_a, s_a, n, _, s_end, r1, _ = state
+        ta, xa, h, lin, r_a, n, _, s_end, r1, _ = state
         f_a = piece(r_a)
         edge = jnp.where(r_a != 0, r_a, r1)
 
@@ -580,16 +580,15 @@ def exprb43_sat(f, t, x, dt):
         te = ta + h1
         r_new = jnp.where(r_a != 0, 0.0, r1).astype(dtype)  # entering the layer, or leaving it through r1
         lin_e = piece(r_new).linearize(te, *ye)
-        return (te, ye, h - h1, lin_e, r_new, edge.astype(dtype), n + 1, *plain(te, ye, h - h1, lin_e, r_new, n + 1))
+        return (te, ye, h - h1, lin_e, r_new, n + 1, *plain(te, ye, h - h1, lin_e, r_new, n + 1))
 
     t = jnp.asarray(t, dtype)
     dt = jnp.asarray(dt, dtype)
-    x_arg = arg(t, q, v)
-    r0 = _layer_regime(x_arg)
+    r0 = _layer_regime(arg(t, q, v))
     lin = piece(r0).linearize(t, q, v)
     n0 = jnp.zeros((), jnp.int32)
-    init = (t, (q, v), dt, lin, r0, x_arg, n0, *plain(t, (q, v), dt, lin, r0, n0))
-    return jax.lax.while_loop(cond, body, init)[7]
+    init = (t, (q, v), dt, lin, r0, n0, *plain(t, (q, v), dt, lin, r0, n0))
+    return jax.lax.while_loop(cond, body, init)[6]
 
 
 # ---------------------------------------------------------------------------------------
