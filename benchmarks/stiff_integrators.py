@@ -23,6 +23,13 @@ one run after compilation (``time.process_time``, best of ``--repeats``, all row
 one after another) and the speedup against RK4 at the case's converged step (``jaxmech.paper`` before this
 benchmark's adoption: 2 µs for the quick-return, 0.1 ms for the toggle); writes
 ``benchmarks/results/stiff_table.json`` and prints a Markdown table.
+
+``--drawn N`` checks the quick-return's robustness runs (``jaxmech.paper.ROBUST_INTEGRATOR`` at its steps): ``N``
+plants drawn as the robustness study draws them (``jaxmech.paper.robustness_spread``, seed 0, 2 s, the nominal
+controller) through :func:`jaxmech.monte_carlo` with ``exprb43_sat`` at 1, 0.25 and 0.1 ms and RK4 at 1 µs, each
+against RK4 at 0.5 µs: the largest and the median over the draws of max |Δθ| (the study's decimated θ(t)), the
+largest relative change of the peak |τ| and of the overshoot, and each study's wall time (its compilation
+included); writes ``benchmarks/results/stiff_drawn.json``.
 """
 
 from __future__ import annotations
@@ -249,10 +256,45 @@ def table(cases, repeats, out):
     return results
 
 
+DRAWN = (("exprb43_sat", 1e-3), ("exprb43_sat", 2.5e-4), ("exprb43_sat", 1e-4), ("rk4", 1e-6))
+
+
+def drawn(n, out):
+    """The quick-return's drawn plants with each of :data:`DRAWN` against RK4 at 0.5 µs (the module docstring)."""
+    from jaxmech import paper
+
+    mech = jm.mechanism("quick_return")
+    ref = paper.reference(mech)
+
+    def study(integrator, dt):
+        t0 = time.perf_counter()
+        res = jm.monte_carlo(mech, paper.GAINS, ref, paper.robustness_spread(mech), n, dt=dt, integrator=integrator,
+                             step_check=0)
+        return res, time.perf_counter() - t0
+
+    truth, truth_s = study("rk4", 5e-7)
+    rows = []
+    for integrator, dt in DRAWN:
+        res, seconds = study(integrator, dt)
+        d = np.abs(res.theta - truth.theta).max(axis=1)
+        rel = {k: float(np.nanmax(np.abs(res.metrics[k] - truth.metrics[k]) / np.maximum(np.abs(truth.metrics[k]), 1e-12)))
+               for k in ("peak_torque", "overshoot")}
+        rows.append({"integrator": integrator, "dt": dt, "max_dtheta": float(d.max()), "median_dtheta": float(np.median(d)),
+                     "worst_draw": int(d.argmax()), "ok": int(res.ok.sum()), "max_rel_change": rel, "seconds": seconds})
+        print(f"  {integrator:12s} dt={dt:g}: max |Δθ| {d.max():.2e} (draw {int(d.argmax())}), median {np.median(d):.2e}; "
+              f"peak |τ| {rel['peak_torque']:.1e}, overshoot {rel['overshoot']:.1e} (relative); {res.ok.sum()}/{n} ok; "
+              f"{seconds:.1f} s", flush=True)
+    Path(out).write_text(json.dumps({"draws": n, "seed": 0, "reference": {"integrator": "rk4", "dt": 5e-7,
+                                                                          "seconds": truth_s}, "rows": rows}, indent=1))
+    print(f"wrote {out}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--table", action="store_true", help="accuracy and CPU time per run through jaxmech.simulate")
     ap.add_argument("--table-cases", default=",".join(TABLE))
+    ap.add_argument("--drawn", type=int, default=0, metavar="N",
+                    help="check the quick-return's robustness runs on N drawn plants instead (writes stiff_drawn.json)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--methods", default="rk4,exprb43,exprb32,rodas4,rodas3")
@@ -260,6 +302,9 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=256, help="plants per timing batch (0: skip timing)")
     ap.add_argument("--out", default=str(HERE / "results" / "stiff_integrators.json"))
     args = ap.parse_args(argv)
+    if args.drawn:
+        drawn(args.drawn, HERE / "results" / "stiff_drawn.json")
+        return 0
     if args.table:
         out = args.out if args.out != str(HERE / "results" / "stiff_integrators.json") else str(HERE / "results" / "stiff_table.json")
         table(args.table_cases.split(","), args.repeats, out)

@@ -67,10 +67,10 @@ ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 2e-4}
 tuned losses are checked at a quarter of it)."""
 
 ROBUST_INTEGRATOR = {"slider_crank": "rk4", "quick_return": "exprb43_sat", "toggle": "rk4"}
-"""Integrator of the robustness and tuning runs at :data:`ROBUST_DT`.  The quick-return takes ``exprb43_sat`` at 1 ms, as its
-reproduced case does: on 16 drawn plants (masses ±20 %, μ ∈ [0, 0.5]) its θ(t) is within 2.4e-6 rad of RK4 at
+"""Integrator of the robustness and tuning runs at :data:`ROBUST_DT`.  The quick-return takes ``exprb43_sat`` at 1 ms,
+as its reproduced case does: on 16 drawn plants (masses ±20 %, μ ∈ [0, 0.5]) its θ(t) is within 2.4e-6 rad of RK4 at
 0.5 µs (median 1.2e-7), and within 4.3e-8 rad at 0.1 ms, where RK4 at 1 µs is 1.5e-7 rad off
-(``docs/integrators.md``)."""
+(``docs/integrators.md``; ``benchmarks/stiff_integrators.py --drawn 16``)."""
 
 MASS_SPREAD = 0.2
 """Relative spread of every body mass in the robustness study (uniform, ±20 %)."""
