@@ -62,9 +62,9 @@ RK4_DT = {"slider_crank": 1e-3, "quick_return": 1e-6, "toggle": 2e-4}
 costs and their RK4 tuning studies take it).  The quick-return's heavier drawn plants (masses
 +20 %) have a layer mode of 1.39e6 1/s, beyond RK4 at 2 µs (the check flags them), so it takes 1 µs."""
 
-ROBUST_DT = {"slider_crank": 1e-3, "quick_return": 1e-3, "toggle": 2e-4}
-"""Step of the robustness and tuning runs [s] with each mechanism's :data:`ROBUST_INTEGRATOR` (their figures and the
-tuned losses are checked at a quarter of it)."""
+ROBUST_DT = {**RK4_DT, "quick_return": 1e-3}
+"""Step of the robustness and tuning runs [s] with each mechanism's :data:`ROBUST_INTEGRATOR` (:data:`RK4_DT` where
+that is RK4; their figures and the tuned losses are checked at a quarter of it)."""
 
 ROBUST_INTEGRATOR = {"slider_crank": "rk4", "quick_return": "exprb43_sat", "toggle": "rk4"}
 """Integrator of the robustness and tuning runs at :data:`ROBUST_DT`.  The quick-return takes ``exprb43_sat`` at 1 ms,

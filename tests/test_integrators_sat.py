@@ -46,20 +46,20 @@ def test_without_switch_argument_it_is_exprb43():
 LAYER = 0.02  # the toy with a layer a 1 ms step can enter: a step moves v by G dt = ε/2; the layer's mode is 500 1/s
 
 
-def _toy_with_layer(gain=G):
-    """v̇ = −gain sat(v/LAYER) with what the rollout gives exprb43_sat for ``sat``: σ/ε and the law held in each piece
+def _toy_with_layer(gain=G, layer=LAYER):
+    """v̇ = −gain sat(v/layer) with what the rollout gives exprb43_sat for ``sat``: σ/ε and the law held in each piece
     of sat (saturated at ±1, linear beyond the edges)."""
     def plain(t, q, v):
-        return -gain * jnp.clip(v / LAYER, -1.0, 1.0)
+        return -gain * jnp.clip(v / layer, -1.0, 1.0)
 
     def piece(regime):
         def f(t, q, v):
-            return -gain * jnp.where(regime == 0, v / LAYER, regime)
+            return -gain * jnp.where(regime == 0, v / layer, regime)
 
         return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v))
 
     return integrators.RHS(plain, lambda t, q, v: integrators.jacobian(plain, t, q, v),
-                           switch_argument=lambda t, q, v: v[0] / LAYER, piece=piece)
+                           switch_argument=lambda t, q, v: v[0] / layer, piece=piece)
 
 
 def _exact(v0, t, gain=G):
@@ -117,21 +117,13 @@ def test_a_step_that_jumps_the_whole_layer_is_split():
     piece the step ends beyond the far edge, so the entry is placed and the step is exact.  With the closed loop's
     own sat in its stages the plain step ends back above the layer (56.8 ε) and hides the crossing."""
     v0 = 23.5 * EPS
-
-    def piece(regime):
-        def f(t, q, v):
-            return -G * jnp.where(regime == 0, v / EPS, regime)
-
-        return integrators.RHS(f, lambda t, q, v: integrators.jacobian(f, t, q, v))
-
-    plain = _toy()
-    rhs = integrators.RHS(plain.f, plain.linearize, switch_argument=lambda t, q, v: v[0] / EPS, piece=piece)
+    rhs = _toy_with_layer(layer=EPS)
     q, v = jax.jit(lambda: integrators.exprb43_sat(rhs, 0.0, (jnp.zeros(1), jnp.full(1, v0)), DT))()
     t1 = (v0 - EPS) / G  # the entry; then v = ε exp(−G (t − t1)/ε), gone within the step
     q_exact = v0 * t1 - 0.5 * G * t1**2 + EPS**2 / G * (1 - np.exp(-G * (DT - t1) / EPS))
     np.testing.assert_allclose(float(q[0]), q_exact, rtol=1e-12)
     assert abs(float(v[0])) < 1e-9 * EPS
-    _, v_plain = jax.jit(lambda: integrators.exprb43(plain, 0.0, (jnp.zeros(1), jnp.full(1, v0)), DT))()
+    _, v_plain = jax.jit(lambda: integrators.exprb43(rhs, 0.0, (jnp.zeros(1), jnp.full(1, v0)), DT))()
     assert float(v_plain[0]) > EPS  # the plain step stays above the layer
 
 
