@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -106,31 +107,39 @@ def validate_spread(spread: Spread, mech: Mechanism) -> None:
 
 def draw_samples(mech: Mechanism, spread: Spread, seed: int, indices) -> dict:
     """The parameters of samples ``indices`` (each from ``fold_in(PRNGKey(seed), i)`` alone)."""
-    base = jax.random.PRNGKey(seed)
-    names = sorted(spread.relative)
-    nominal = mech.params
+    names = tuple(sorted(spread.relative))
+    interval = lambda r: None if r is None else (float(r[0]), float(r[1]))  # noqa: E731
+    sampler = _sampler(names, tuple(float(spread.relative[n]) for n in names), tuple(float(mech.params[n]) for n in names),
+                       spread.distribution, interval(spread.friction), float(spread.q0), interval(spread.slider_force),
+                       mech.dof)
+    return sampler(jax.random.PRNGKey(seed), jnp.asarray(indices))
 
-    def one(i):
+
+@functools.lru_cache(maxsize=16)
+def _sampler(names, relative, nominal, distribution, friction, q0_spread, slider_force, dof):
+    """:func:`draw_samples` for one spread, compiled once (every chunk of a study calls it)."""
+
+    def draw(base, i):
         key = jax.random.fold_in(base, i)
         out, rejected = {}, jnp.zeros((), jnp.int32)
-        for j, name in enumerate(names):
+        for j, (name, r, p) in enumerate(zip(names, relative, nominal)):
             k = jax.random.fold_in(key, j)
             shape = (CANDIDATES,)
-            u = jax.random.uniform(k, shape, minval=-1.0, maxval=1.0) if spread.distribution == "uniform" else jax.random.normal(k, shape)
-            values = nominal[name] * (1.0 + spread.relative[name] * u)
-            ok = (values > 0) if float(nominal[name]) > 0 else jnp.ones(shape, bool)
+            u = jax.random.uniform(k, shape, minval=-1.0, maxval=1.0) if distribution == "uniform" else jax.random.normal(k, shape)
+            values = p * (1.0 + r * u)
+            ok = (values > 0) if p > 0 else jnp.ones(shape, bool)
             first = jnp.argmax(ok)
             out[name] = values[first]
             rejected = rejected + first
         extra = jax.random.split(jax.random.fold_in(key, len(names)), 3)
-        mu = (jax.random.uniform(extra[0], (), minval=spread.friction[0], maxval=spread.friction[1])
-              if spread.friction is not None else jnp.zeros(()))
-        dq0 = spread.q0 * jax.random.uniform(extra[1], (mech.dof,), minval=-1.0, maxval=1.0)
-        force = (jax.random.uniform(extra[2], (), minval=spread.slider_force[0], maxval=spread.slider_force[1])
-                 if spread.slider_force is not None else jnp.zeros(()))
+        mu = (jax.random.uniform(extra[0], (), minval=friction[0], maxval=friction[1])
+              if friction is not None else jnp.zeros(()))
+        dq0 = q0_spread * jax.random.uniform(extra[1], (dof,), minval=-1.0, maxval=1.0)
+        force = (jax.random.uniform(extra[2], (), minval=slider_force[0], maxval=slider_force[1])
+                 if slider_force is not None else jnp.zeros(()))
         return {"params": out, "mu": mu, "dq0": dq0, "slider_force": force, "rejected": rejected}
 
-    return jax.vmap(one)(jnp.asarray(indices))
+    return jax.jit(jax.vmap(draw, in_axes=(None, 0)))
 
 
 @dataclass
@@ -320,6 +329,7 @@ def monte_carlo(
     starts = list(range(0, n, chunk_size))
     done = _finished_chunks(chunk_dir, len(starts))
     pieces = _load_finished(chunk_dir, done)
+    seconds = []  # wall time of each chunk computed here: the first includes the compilation
     for c, lo in enumerate(starts):
         hi = min(n, lo + chunk_size)
         if c not in pieces:
@@ -329,7 +339,9 @@ def monte_carlo(
             args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
             if n_dev > 1:
                 args = distributed.to_global(args, sharding)
+            started = time.perf_counter()
             mets, status, t_status, theta, tau, lam, q_start = distributed.to_host(run_chunk(*shared, *steps, *args))
+            seconds.append(time.perf_counter() - started)
             keep = slice(0, idx.size)
             piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
                      "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
@@ -358,14 +370,25 @@ def monte_carlo(
     elif step_check:
         refined = (np.asarray(dt / convergence.REFINE, steps[0].dtype), steps[1] * convergence.REFINE)
         check = _step_check(run_chunk, (*shared, *refined), mech, spread, seed, result, step_check, n_dev, sharding, dt,
-                            save_every * dt, padded_chunk)
+                            save_every * dt, padded_chunk, _rerun_costs_less(seconds))
         result.summary["step_check"] = check.as_dict()
     return result
 
 
-def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, sharding, dt, sample_dt, chunk):
+def _rerun_costs_less(seconds) -> bool:
+    """Whether a chunk re-run at ``dt / 4`` is measured to cost less than compiling the chunk function for another
+    batch size: the first chunk's wall time less a later one's is the compilation (process 0's verdict on every
+    process, so that all run the same program)."""
+    if len(seconds) < 2:
+        return False
+    run = float(np.median(seconds[1:]))
+    return bool(distributed.broadcast(np.asarray(convergence.REFINE * run < seconds[0] - run)))
+
+
+def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, sharding, dt, sample_dt, chunk, pad_to_chunk):
     """:class:`jaxmech.convergence.StepConvergence` of ``k`` ok samples (evenly spread) re-run at ``dt / 4``, padded
-    to the study's ``chunk`` (the compiled chunk runs them) where that at most doubles them."""
+    to the study's ``chunk`` (the compiled chunk runs them, no second compilation) where that at most doubles them or
+    ``pad_to_chunk`` says the re-run costs less than a compilation."""
     ok = np.flatnonzero(result.ok)
     refined_dt = dt / convergence.REFINE
     if ok.size == 0:
@@ -373,7 +396,8 @@ def _step_check(run_chunk, shared, mech, spread, seed, result, k, n_dev, shardin
     rows = ok[np.unique(np.linspace(0, ok.size - 1, min(k, ok.size)).round().astype(int))]
     ids = result.index[rows]
     size = ids.size + -ids.size % n_dev
-    padded = np.concatenate([ids, np.full((chunk if size <= chunk <= 2 * size else size) - ids.size, ids[-1])])
+    through_chunk = size <= chunk and (chunk <= 2 * size or pad_to_chunk)
+    padded = np.concatenate([ids, np.full((chunk if through_chunk else size) - ids.size, ids[-1])])
     draws = draw_samples(mech, spread, seed, padded)
     args = (draws["params"], draws["mu"], draws["dq0"], draws["slider_force"])
     if n_dev > 1:

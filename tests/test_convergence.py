@@ -130,3 +130,17 @@ def test_monte_carlo_reports_its_step_check(case, caplog):
     assert bad.summary["failures_by_reason"] == {"unstable step": 6} and not bad.summary["step_check"]["converged"]
     with pytest.raises(ValueError, match="step_check=-1"):
         jm.monte_carlo(mech, gains, reference, spread, 6, step_check=-1)
+
+
+def test_a_study_in_chunks_checks_through_its_compiled_chunk_when_that_is_measured_cheaper(case, caplog):
+    """One sample re-run at dt/4 in a study of 2 chunks of 3: padding it to a chunk more than doubles it, but a
+    chunk's run (milliseconds) is measured to cost less than compiling for one sample (the first chunk's extra
+    seconds), so the check goes through the study's program: one compilation."""
+    mech = case[0]
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax._src.interpreters.pxla"):
+        study = jm.monte_carlo(mech, paper.GAINS, paper.reference(mech), paper.robustness_spread(mech), 6, seed=1,
+                               t_final=T_FINAL, dt=1e-3, chunk_size=3, step_check=1)
+    assert study.summary["step_check"]["converged"] and len(study.summary["step_check"]["samples"]) == 1
+    assert sum(r.getMessage().startswith("Compiling jit(one)") for r in caplog.records) == 1
+    assert jm.montecarlo._rerun_costs_less([3.0, 0.1, 0.1]) and not jm.montecarlo._rerun_costs_less([1.0, 0.5, 0.5])
+    assert not jm.montecarlo._rerun_costs_less([3.0])  # one chunk: its compilation is not measured

@@ -659,8 +659,9 @@ def _cmd_montecarlo(args) -> int:
     montecarlo_figures(out, result, geo.q_target[0], mech.name)
     st = s["metrics"]["settling_time_2pct_final"]
     pt = s["metrics"]["peak_torque"]
-    print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {st['p50']} s, "
-          f"p95 {st['p95']} s; peak |τ| p95 {pt['p95']} N·m")
+    shown = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731  (None: no ok sample)
+    print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {shown(st['p50'])} s, "
+          f"p95 {shown(st['p95'])} s; peak |τ| p95 {shown(pt['p95'])} N·m")
     if "step_check" in s:
         check = s["step_check"]
         print(f"step check ({len(check.get('samples', []))} samples at dt = {check['refined_dt']:g} s): "
