@@ -1,31 +1,49 @@
 """Tests run in float64 (the library itself never flips the flag), and write only inside pytest's temporary folders.
 
-They compile with XLA:CPU's earlier elemental emitters (``--xla_cpu_use_fusion_emitters=false``), set here before
-JAX starts and inherited by the CLI's and the distributed test's subprocesses: the suite is mostly compilation, and
-this halves that (backend compilation 860 → 453 s of CPU; the suite 13.4 → 8.8 minutes on the 2-core machine, the
-same tests passing).  ``JAXMECH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults, as the library compiles
-everything for a user but its fused forward batches (:func:`jaxmech.batch_compiler_options`); the suite passes both
-ways.  The flag is set only where this jaxlib knows it: XLA aborts on an unknown flag.
+The suite is mostly XLA compilation, so it compiles faster than the library does for a user, with two XLA:CPU
+options set here before JAX starts (inherited by the CLI's and the distributed test's subprocesses):
+
+* ``--xla_cpu_use_fusion_emitters=false``, the earlier elemental emitters (backend compilation 860 → 453 s of CPU;
+  the suite 13.4 → 8.8 minutes on the 2-core machine, the same tests passing);
+* ``--xla_backend_optimization_level=0``, LLVM without its optimisations (the suite 7.5 → 6.0 minutes, the same
+  tests passing; the programs run slower, which the tests' small batches hardly feel).
+
+``JAXMECH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults, as the library compiles everything for a user but
+its fused forward batches (:func:`jaxmech.batch_compiler_options`): the suite passes both ways, and CI (``.ci/run``)
+runs its derivative tests that way too, since an optimising compiler is where a wrong derivative was once found
+(the README's performance section).  Each option is set only where this jaxlib knows it: XLA aborts on an unknown
+flag.
 """
 
 import os
 import subprocess
 import sys
 
-TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0")
+
+
+def _accepted(flags: str) -> bool:
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"],
+                           env=env, capture_output=True)
+    return probe.returncode == 0
 
 
 def _compile_faster():
-    """Append :data:`TEST_XLA_FLAG` to ``XLA_FLAGS`` if a throw-away interpreter accepts it (once per run: the
+    """Append :data:`TEST_XLA_FLAGS` to ``XLA_FLAGS``, each if a throw-away interpreter accepts it (once per run: the
     pytest-xdist workers inherit the variable)."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if os.environ.get("JAXMECH_TEST_XLA_DEFAULTS") == "1" or TEST_XLA_FLAG in flags:
+    missing = [f for f in TEST_XLA_FLAGS if f not in flags]
+    if os.environ.get("JAXMECH_TEST_XLA_DEFAULTS") == "1" or not missing:
         return
-    env = {**os.environ, "XLA_FLAGS": f"{flags} {TEST_XLA_FLAG}".strip(), "JAX_PLATFORMS": "cpu"}
-    probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"],
-                           env=env, capture_output=True)
-    if probe.returncode == 0:
-        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+    together = f"{flags} {' '.join(missing)}".strip()
+    if _accepted(together):
+        os.environ["XLA_FLAGS"] = together
+        return
+    for flag in missing:
+        if _accepted(f"{flags} {flag}".strip()):
+            flags = f"{flags} {flag}".strip()
+    os.environ["XLA_FLAGS"] = flags
 
 
 _compile_faster()
