@@ -161,13 +161,14 @@ def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every
         lin = jax.lax.stop_gradient(layer(system, t, q, qd))  # status only: no gradient
         return stability.check(integrator, lin.Fq, lin.Fv, dt)
 
-    def one_step(carry, _):
+    every = stability.CHECK_EVERY
+    n_steps = (n_save - 1) * save_every if save_every is not None else None
+
+    def advance(carry, now, padded):
+        """One step; ``now``: the step check made at the start of this step's group of ``CHECK_EVERY`` steps, which
+        only a step with ``k % CHECK_EVERY == 0`` acts on.  ``padded``: steps past the run's end change nothing."""
         q, qd, k, status, t_status, failed = carry
         t = k * dt
-        if check_step:  # every CHECK_EVERY steps (k is not batched: a branch, also under vmap)
-            now = jax.lax.cond(k % stability.CHECK_EVERY == 0, check, lambda *_: no_check, t, q, qd)
-        else:
-            now = no_check
         q_new, qd_new = step(f, t, (q, qd), dt)
         exists, regular = placed(system.plant, q_new)
         finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(qd_new)) & exists
@@ -175,29 +176,72 @@ def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every
         # a singular or non-finite state stops the run; an unstable step is recorded and the run goes on
         # (its later samples are not to be trusted: Trajectory.valid), so a singularity after it still shows
         alive = (status == Status.OK) | (status == Status.UNSTABLE_STEP)
+        if padded:
+            alive = alive & (k < n_steps)
         stop_now = alive & (hard != Status.OK)
         running = alive & (hard == Status.OK)
-        flag_now = (status == Status.OK) & now.unstable & (hard == Status.OK)
+        flag_now = (status == Status.OK) & now.unstable & (hard == Status.OK) & alive & (k % every == 0)
         q = jnp.where(running, q_new, q)
         qd = jnp.where(running, qd_new, qd)
         t_status = jnp.where(stop_now, t + dt, jnp.where(flag_now, t, t_status))
         failed = jax.tree_util.tree_map(lambda old, new: jnp.where(flag_now, new, old), failed, now)
         status = jnp.where(stop_now, hard, jnp.where(flag_now, Status.UNSTABLE_STEP, status))
-        return (q, qd, k + 1, status, t_status, failed), None
+        return q, qd, k + 1, status, t_status, failed
 
-    step_fn = jax.checkpoint(one_step) if checkpoint else one_step
+    step_fn = jax.checkpoint(advance, static_argnums=(2,)) if checkpoint else advance
+
+    def checked(carry):  # the step check at the carry's state
+        return check(carry[2] * dt, carry[0], carry[1])
+
+    def steps(carry, now, count, padded=False):  # ``count`` steps under one check result
+        if count == 1:
+            return step_fn(carry, now, padded)
+        return jax.lax.scan(lambda c, _: (step_fn(c, now, padded), None), carry, None, length=count)[0]
+
+    # Where samples are saved more often than the step is checked (a single run saving every step), the check is made
+    # at the start of each group of CHECK_EVERY steps, outside the steps, so that no step carries a branch: a
+    # lax.cond in every step cost a single slider-crank run 4.5 against 3.0 ms.  Otherwise each step branches on k
+    # (batches saving sparsely: no clear difference either way, in interleaved timings noisier than that).
+    if not check_step:
+        layout = "unchecked"
+    elif save_every is not None and save_every < every and every % save_every == 0:
+        layout = "blocks in each group"
+    else:
+        layout = "branching"
+
+    def branching_step(carry, _):
+        now = jax.lax.cond(carry[2] % every == 0, checked, lambda c: no_check, carry)
+        return step_fn(carry, now, False), None
 
     def save_block(carry, _):  # save_every steps, then the state reached: only (q, q̇) leave the loop
-        if save_every is None:  # a while loop: forward-mode derivatives only
-            carry = jax.lax.fori_loop(0, stride, lambda _, c: step_fn(c, None)[0], carry)
-        elif save_every == 1:
-            carry = step_fn(carry, None)[0]
-        else:
-            carry = jax.lax.scan(step_fn, carry, None, length=save_every)[0]
+        if save_every is not None:
+            carry = (jax.lax.scan(branching_step, carry, None, length=save_every)[0] if layout == "branching"
+                     else steps(carry, no_check, save_every))
+        else:  # a while loop: forward-mode derivatives only
+            body = (lambda _, c: branching_step(c, None)[0]) if layout == "branching" else \
+                (lambda _, c: step_fn(c, no_check, False))
+            carry = jax.lax.fori_loop(0, stride, body, carry)
         return carry, (carry[0], carry[1])
 
     init = (q0, qd0, jnp.zeros((), dtype), jnp.asarray(Status.OK, jnp.int32), jnp.asarray(jnp.inf, dtype), no_check)
-    final, (q_saved, qd_saved) = jax.lax.scan(save_block, init, None, length=n_save - 1)
+    if layout == "blocks in each group":  # the last group padded past the run's end, its extra samples dropped
+        per_group = every // save_every
+        groups = -(-(n_save - 1) // per_group)
+        padded = groups * per_group != n_save - 1
+
+        def group(carry, _):
+            now = checked(carry)
+
+            def block(c, _):
+                c = steps(c, now, save_every, padded)
+                return c, (c[0], c[1])
+
+            return jax.lax.scan(block, carry, None, length=per_group)
+
+        final, saved = jax.lax.scan(group, init, None, length=groups)
+        q_saved, qd_saved = (x.reshape(-1, *x.shape[2:])[: n_save - 1] for x in saved)
+    else:
+        final, (q_saved, qd_saved) = jax.lax.scan(save_block, init, None, length=n_save - 1)
     q_all = jnp.concatenate([q0[None], q_saved])
     qd_all = jnp.concatenate([qd0[None], qd_saved])
     # sample i is the state after i·save_every steps, at t = (i·save_every)·dt (the loop's step count k is the
