@@ -121,10 +121,13 @@ def save_stride(t_final: float, dt: float, save_dt: float) -> int:
     return k
 
 
-@partial(jax.jit, static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check"))
-def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every, checkpoint, fuse, step_check=True):
+@partial(jax.jit, static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check",
+                                   "group_checks"))
+def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every, checkpoint, fuse, step_check=True,
+             group_checks=False):
     """``n_save`` samples, each ``save_every`` steps of ``dt`` apart; ``save_every=None``: ``stride`` steps apart, a
-    traced whole number (the blocks in a ``fori_loop``), so runs with the same ``n_save`` share one compilation."""
+    traced whole number (the blocks in a ``fori_loop``), so runs with the same ``n_save`` share one compilation.
+    ``group_checks``: the loop layout for one run (below), the same trajectory and status."""
     step = INTEGRATORS[integrator]
     dtype = q0.dtype
     maybe_fused = scalarize if fuse else (lambda fn: fn)
@@ -198,13 +201,14 @@ def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every
             return step_fn(carry, now, padded)
         return jax.lax.scan(lambda c, _: (step_fn(c, now, padded), None), carry, None, length=count)[0]
 
-    # Where samples are saved more often than the step is checked (a single run saving every step), the check is made
-    # at the start of each group of CHECK_EVERY steps, outside the steps, so that no step carries a branch: a
-    # lax.cond in every step cost a single slider-crank run 4.5 against 3.0 ms.  Otherwise each step branches on k
-    # (batches saving sparsely: no clear difference either way, in interleaved timings noisier than that).
+    # With group_checks, where samples are saved more often than the step is checked (one run saving every step),
+    # the check is made at the start of each group of CHECK_EVERY steps, outside the steps, so that no step carries a
+    # branch: a lax.cond in every step cost one slider-crank run 4.5 against 3.0 ms.  Under vmap the nested loop is
+    # the slower (B = 256 rollouts of 500 steps saving each: 0.020 against 0.011 s, their derivatives 1.4-2.1x), so
+    # batches and derivatives keep a branch on k in every step.
     if not check_step:
         layout = "unchecked"
-    elif save_every is not None and save_every < every and every % save_every == 0:
+    elif group_checks and save_every is not None and save_every < every and every % save_every == 0:
         layout = "blocks in each group"
     else:
         layout = "branching"
@@ -493,9 +497,12 @@ def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_
     system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching, shared)
     static = isinstance(save_every, (int, np.integer))
     fuse = fused_by_default(plant) if fuse is None else bool(fuse)
+    # a direct call (no jit, vmap or derivative around it) runs one plant: the layout that is faster for one run
+    direct = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((system, q0, qd0, dt, save_every)))
     out, status, t_status, status_rate, safe_dt = _rollout(
         system, q0, qd0, dt, None if static else save_every, integrator=integrator, n_save=n_save,
         save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
+        group_checks=direct,
     )
     return Trajectory(**out, status=status, t_status=t_status, status_rate=status_rate, safe_dt=safe_dt,
                       sliders=plant.geometry.sliders, integrator=integrator)

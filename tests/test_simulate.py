@@ -221,6 +221,22 @@ def test_unstable_step_is_a_status_with_the_safe_step():
         jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-3)  # a status, no warning
 
 
+def test_a_direct_call_and_a_jitted_one_give_the_same_run_and_status():
+    """A direct call groups the step checks outside the steps (10 at a time, the last group padded past the end:
+    1,203 steps); under jit each step branches on its count.  The thin layer's slider-crank at 1 ms is flagged at
+    t = 0.08 s, not at the first check: the same samples, status, time, rate and safe step both ways."""
+    mech = jm.mechanism("slider_crank")
+    gains, ref = jm.Gains(eps=0.005), jm.setpoint(5.76, 15.0)
+    run = lambda m: jm.simulate(m, gains, ref, jnp.asarray([4.712]), jnp.zeros(1), 1.203, 1e-3)  # noqa: E731
+    direct, jitted = run(mech), jax.jit(run)(mech)
+    assert int(direct.status) == jm.Status.UNSTABLE_STEP and float(direct.t_status) == pytest.approx(0.08)
+    for name in ("q", "qd", "status", "t_status"):  # what the loop computes
+        np.testing.assert_array_equal(np.asarray(getattr(direct, name)), np.asarray(getattr(jitted, name)), err_msg=name)
+    for name in ("tau", "lam", "status_rate", "safe_dt"):  # evaluated after it, in another program: rounding apart
+        np.testing.assert_allclose(np.asarray(getattr(direct, name)), np.asarray(getattr(jitted, name)), rtol=1e-13,
+                                   atol=0, err_msg=name)
+
+
 def test_references_quintic_and_periodic():
     q = jm.reference.evaluate(jm.quintic(4.712, 5.76, 0.5), 0.25)
     np.testing.assert_allclose(q[0], 0.5 * (4.712 + 5.76))
