@@ -460,6 +460,9 @@ def simulate(
     concrete = all_concrete(q0, plant)
     if all_concrete(gains):
         check_gains(gains, plant, switching)
+        # strongly typed arrays: gains given as Python numbers (weakly typed) and as arrays, such as the paper's and
+        # tuned ones, share one compilation (reproduce's tuned quick-return compiled its run a second time, 8.5 s)
+        gains = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), gains)
     if concrete:
         check_assembly(plant, q0)
     if dt is None:

@@ -30,7 +30,7 @@ continues bit-for-bit.
 Several devices, several processes: the training batch is one global array over a 1-D mesh of
 ``jax.devices()`` (padded to a multiple of the device count with copies of the last plant, which
 the loss leaves out), so each device runs its share of the plants and the batch loss and its
-gradient are one ``jit`` whose sum over plants is XLA's all-reduce.  Under ``jax.distributed``
+gradient are one ``jit`` whose sum over plants is XLA's all-reduce (a nominal run, one plant, stays on one device).  Under ``jax.distributed``
 (:func:`jaxmech.distributed.initialize`) every process runs the same optimiser on the same
 (replicated) iterate; only process 0 writes the checkpoint, and processes started for another run
 (the configuration hash) are refused before the first step.  A non-finite loss or gradient stops the run with
@@ -54,6 +54,7 @@ import optax
 
 import jaxmech as jm
 from jaxmech import convergence, distributed
+from jaxmech._background import in_background
 from jaxmech.io import config_hash, write_json
 from jaxmech.model import unknown_name
 
@@ -342,6 +343,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     else:
         value_and_grad = jax.jit(lambda z, w, d: _clipped_value_and_grad(functools.partial(per_sample, batch=d), risk,
                                                                          cvar_alpha, sample_clip)(z, w))
+    check_loss = functools.partial(make_loss, mech, objective, reference, names, bounds, init, draws, t_final=t_final,
+                                   risk=risk, cvar_alpha=cvar_alpha, friction=friction, switching=switching,
+                                   surrogate=surrogate, move_time=move_time, with_status=True, plants=n_plants,
+                                   integrator=integrator)
     opt = optimizer or default_optimizer()
     if isinstance(opt, optax.GradientTransformationExtraArgs):  # line searches (optax.lbfgs) call the loss themselves
         update = jax.jit(lambda g, state, z, val, d: opt.update(g, state, z, value=val, grad=g,
@@ -376,8 +381,14 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             error = str(exc)
         distributed.agree(error, TuningError)
         distributed.check_same(config_hash({"step": start, "z": np.asarray(z).tolist()}), "checkpoint")
+    z_like = np.asarray(z)
     if replicated is not None:  # the iterate and the optimiser's state: the same on every device
         z, state = distributed.to_global(jax.tree_util.tree_map(np.asarray, (z, state)), replicated)
+    if start < steps:  # the first step's program traced here, so that its compilation (no GIL) is what runs beside:
+        widen = surrogate.widening(start)
+        value_and_grad.lower(z, None if widen == 1.0 else jnp.asarray(widen), draws)
+    # the loss at dt/4 that checks the result, traced and compiled beside the tuning steps' compilation
+    at_refined = in_background(lambda: _refined_loss(check_loss, dt, draws, replicated, z_like))
     batch_size = n_plants * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
     # forward mode: n jvps, each a rollout and its tangent; reverse mode counted as 3 rollouts (its measured cost
     # is higher: benchmarks/run.py's gradient rows)
@@ -427,11 +438,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         if ck_path is not None and len(history) == step and distributed.is_writer():
             _save(ck_path, z, state, step, history, config)
         raise
-    check_loss = functools.partial(make_loss, mech, objective, reference, names, bounds, init, draws, t_final=t_final,
-                                   risk=risk, cvar_alpha=cvar_alpha, friction=friction, switching=switching,
-                                   surrogate=surrogate, move_time=move_time, with_status=True, plants=n_plants,
-                                   integrator=integrator)
-    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated)
+    except Exception:  # the run's own error, once the compilation beside it has ended (not in mid-compilation at exit)
+        at_refined(raise_error=False)
+        raise
+    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated, at_refined())
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
     best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
     rho = surrogate.floor(mech, best_ref, dt, integrator)
@@ -440,23 +450,35 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                       np.asarray(best_z), best_step, mode, best_ref, rho, step_check)
 
 
-def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated=None):
+def _placed(z, replicated):
+    """An iterate where the jitted losses take it: as it is on one device, else replicated on every device."""
+    return z if replicated is None else distributed.to_global(np.asarray(z), replicated)
+
+
+def _refined_loss(make_checked_loss, dt, draws=None, replicated=None, z=None):
+    """``(z, batch) -> (loss, status)`` at ``dt / 4`` with the same law (its ``ε`` floor for ``dt``), jitted;
+    compiled ahead for iterates like ``z`` when one is given.  ``make_checked_loss(dt=…)`` builds the loss."""
+    refined_loss = make_checked_loss(dt=dt / convergence.REFINE, floor_dt=dt)[0]
+    jitted = jax.jit(lambda z_, d: refined_loss(z_) if d is None else refined_loss(z_, None, d))
+    return jitted if z is None else jitted.lower(_placed(z, replicated), draws).compile()
+
+
+def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated=None, compiled=None):
     """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose loss at
     ``dt / 4`` agrees with its loss at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
     :data:`STEP_CHECK_CANDIDATES` best; the best of them, marked not converged, when none does.
 
     Candidates are the iterates at the final ``ε`` (no continuation factor; their loss at ``dt`` is in
-    the history); without history, the initial one.  One compilation: the loss at ``dt / 4``.
-    ``make_checked_loss(dt=…)`` builds the loss, jitted with ``draws`` as its argument (``None``: the loss's own
-    plants); ``replicated``: where an iterate goes (several devices).
+    the history); without history, the initial one.  One compilation: the loss at ``dt / 4`` (``compiled``: that
+    program already compiled, :func:`_refined_loss`).  ``make_checked_loss(dt=…)`` builds the loss, jitted with
+    ``draws`` as its argument (``None``: the loss's own plants); ``replicated``: where an iterate goes (several
+    devices).
     """
     final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
     ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
     refined_dt = dt / convergence.REFINE
-    # the same law, a quarter of the step
-    refined_loss = make_checked_loss(dt=refined_dt, floor_dt=dt)[0]
-    at_refined_jit = jax.jit(lambda z, d: refined_loss(z) if d is None else refined_loss(z, None, d))
-    place = (lambda z: z) if replicated is None else (lambda z: distributed.to_global(np.asarray(z), replicated))  # noqa: E731
+    at_refined_jit = compiled or _refined_loss(make_checked_loss, dt)
+    place = functools.partial(_placed, replicated=replicated)
     at_refined = lambda z: at_refined_jit(place(z), draws)  # noqa: E731
     if ranked:
         candidates = [(h["step"], jnp.asarray(h["z"]), h["loss"], h.get("not_ok", 0)) for h in ranked]
@@ -481,15 +503,17 @@ def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated
 def _place(draws):
     """``(draws, replicated)``: on one device as they are (``replicated`` None); on several, padded to a multiple
     of the device count with copies of the last plant and sharded over a mesh of every device (of every
-    process), with the sharding an iterate takes (the same on every device)."""
+    process), with the sharding an iterate takes (the same on every device).  One plant (a nominal run) stays on
+    one device: padded copies would only repeat it, and its loss then has no cross-device sum (each process
+    computes the same run)."""
     devices = jax.devices()
-    if len(devices) == 1:
+    n = int(draws["mu"].shape[0])
+    if len(devices) == 1 or n == 1:
         return draws, None
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
     mesh = Mesh(np.array(devices), ("batch",))
-    n = int(draws["mu"].shape[0])
     rows = np.minimum(np.arange(-(-n // len(devices)) * len(devices)), n - 1)
     padded = jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], draws)
     return distributed.to_global(padded, NamedSharding(mesh, P("batch"))), NamedSharding(mesh, P())

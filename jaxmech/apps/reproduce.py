@@ -10,6 +10,7 @@ paper leaves open are in :data:`CHOICES` (and ``docs/parameters.md``).
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ from tuning import Objective, tune
 from .. import convergence, metrics, paper
 from ..control import GAIN_NAMES, Gains
 from ..dynamics import multipliers
+from .._background import in_background, serialized
 from ..io import ensure_writable_dir, write_json, write_text
 from ..mechanisms import PAPER_MECHANISMS, mechanism
 from ..montecarlo import STEP_CHECK_SAMPLES, monte_carlo
@@ -302,28 +304,26 @@ def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
                        f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
 
 
-def _tuned_section(runs, cases, draws, tune_steps, tuned_dir, progress) -> dict:
-    out = {}
-    for name in PAPER_MECHANISMS:
-        t0 = time.perf_counter()
-        mech, paper_gains, paper_traj = runs[name]
-        gains, source = _tuned_gains(name, runs, tune_steps, tuned_dir, progress)
-        case = next(c for c in CASES if c.key == name)
-        # tuned gains may need a finer step than the paper's: the one at which their figures are converged
-        traj, check = convergence.converged_simulation(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
-                                                       save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
-                                                       integrator=case.integrator)
-        row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
-               "paper_step_check": cases[name]["step_check"],
-               "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
-        if draws:
-            res = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]))
-            s = res.summary["metrics"]
-            row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
-                             "peak_torque": s["peak_torque"], "step_check": res.summary["step_check"]}
-        row["seconds"] = time.perf_counter() - t0
-        out[name] = row
-    return out
+def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dict:
+    """The "tuned against paper gains" row of one mechanism (its nominal case in ``runs`` and ``cases``)."""
+    t0 = time.perf_counter()
+    mech, paper_gains, paper_traj = runs[name]
+    gains, source = _tuned_gains(name, runs, tune_steps, tuned_dir, progress)
+    case = next(c for c in CASES if c.key == name)
+    # tuned gains may need a finer step than the paper's: the one at which their figures are converged
+    traj, check = convergence.converged_simulation(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
+                                                   save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
+                                                   integrator=case.integrator)
+    row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
+           "paper_step_check": cases[name]["step_check"],
+           "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
+    if draws:
+        res = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]))
+        s = res.summary["metrics"]
+        row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
+                         "peak_torque": s["peak_torque"], "step_check": res.summary["step_check"]}
+    row["seconds"] = time.perf_counter() - t0
+    return row
 
 
 def _tuned_report(tuned: dict, robust: dict) -> str:
@@ -375,26 +375,23 @@ def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = 8, tun
         raise ValueError(f"--tuned {tuned_dir}: no such folder")
     out = ensure_writable_dir(out_dir)
     start = time.perf_counter()
-    runs, m = {}, {}
-    for i, case in enumerate(CASES, 1):
-        t0 = time.perf_counter()
-        progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s ({case.integrator}), {T_FINAL:g} s ...")
-        mech, gains, traj = case.run()
-        runs[case.key] = (mech, gains, traj)
-        s = metrics.summary(traj)
-        fine = case.run(refine=convergence.REFINE)[2]  # every figure checked against a quarter of the step
-        check = convergence.compare(s, metrics.summary(fine), case.dt, case.dt / convergence.REFINE,
-                                    float(traj.t[1] - traj.t[0]), status=traj.status)
-        s["step_check"] = check.as_dict()
-        s["status"] = traj.status_message()
-        s["force_loop_deviation"] = float(_force_error_check(mech, traj, gains.K))
-        s["final_theta"] = float(traj.q[-1, 0])
-        s["target_theta"] = float(mech.geometry.q_target[0])
-        m[case.key] = s
-        progress(f"      settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
-                 f"peak |τ| {s['peak_torque']:.3g} N·m; step check: {check.message()}  [{time.perf_counter() - t0:.1f} s]")
-    robust = _robustness(draws, progress) if draws else {}
-    tuned = _tuned_section(runs, m, draws, tune_steps, tuned_dir, progress) if (tune_steps or tuned_dir) else {}
+    progress = serialized(progress)
+    # each mechanism's cases and tuned row, and the robustness studies, on threads side by side: none depends on
+    # another, and none of their programs has a cross-device collective (jaxmech._background); the quick-return's,
+    # the longest, first
+    lanes = {name: in_background(functools.partial(_lane, name, draws, tune_steps, tuned_dir, progress))
+             for name in sorted(PAPER_MECHANISMS, key=lambda n: n != "quick_return")}
+    robustness = in_background(lambda: _robustness(draws, progress)) if draws else (lambda raise_error=True: {})
+    try:
+        done = {name: wait() for name, wait in lanes.items()}
+        robust = robustness()
+    except Exception:  # the error itself, once the work beside has ended (not in mid-compilation at exit)
+        for wait in (*lanes.values(), robustness):
+            wait(raise_error=False)
+        raise
+    runs = {k: v for name in PAPER_MECHANISMS for k, v in done[name][0].items()}
+    m = {case.key: done[case.mechanism][1][case.key] for case in CASES}
+    tuned = {name: done[name][2] for name in PAPER_MECHANISMS if done[name][2] is not None}
     progress("writing figures and animations ...")
     figures = _figures(out, runs)
     for key in ("slider_crank", "quick_return", "toggle"):
@@ -410,3 +407,32 @@ def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = 8, tun
     held = sum(c["holds"] for c in claims)
     progress(f"done in {elapsed:.1f} s: {held} of {len(claims)} claims hold; see {out / 'report.md'}")
     return {"cases": m, "claims": claims}
+
+
+def _case(i, case, progress):
+    """``(run, metrics)`` of case ``i`` of :data:`jaxmech.paper.CASES`, its figures checked at a quarter of the step."""
+    t0 = time.perf_counter()
+    progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s ({case.integrator}), {T_FINAL:g} s ...")
+    mech, gains, traj = case.run()
+    s = metrics.summary(traj)
+    fine = case.run(refine=convergence.REFINE)[2]  # every figure checked against a quarter of the step
+    check = convergence.compare(s, metrics.summary(fine), case.dt, case.dt / convergence.REFINE,
+                                float(traj.t[1] - traj.t[0]), status=traj.status)
+    s["step_check"] = check.as_dict()
+    s["status"] = traj.status_message()
+    s["force_loop_deviation"] = float(_force_error_check(mech, traj, gains.K))
+    s["final_theta"] = float(traj.q[-1, 0])
+    s["target_theta"] = float(mech.geometry.q_target[0])
+    progress(f"      {case.key} settles (2 %) at {s['settling_time_2pct']:.3f} s, overshoot {100 * s['overshoot']:.2f} %, "
+             f"peak |τ| {s['peak_torque']:.3g} N·m; step check: {check.message()}  [{time.perf_counter() - t0:.1f} s]")
+    return (mech, gains, traj), s
+
+
+def _lane(name, draws, tune_steps, tuned_dir, progress):
+    """``(runs, metrics, tuned row or None)``: mechanism ``name``'s cases, then its tuned row."""
+    runs, m = {}, {}
+    for i, case in enumerate(CASES, 1):
+        if case.mechanism == name:
+            runs[case.key], m[case.key] = _case(i, case, progress)
+    tuned = _tuned_row(name, runs, m, draws, tune_steps, tuned_dir, progress) if (tune_steps or tuned_dir) else None
+    return runs, m, tuned
