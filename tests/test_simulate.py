@@ -237,6 +237,20 @@ def test_a_direct_call_and_a_jitted_one_give_the_same_run_and_status():
                                    atol=0, err_msg=name)
 
 
+def test_gains_as_python_numbers_and_as_arrays_share_one_compilation():
+    """The paper's gains (Python numbers, weakly typed) and tuned ones (arrays) are the same program: simulate takes
+    concrete gains as strongly typed arrays, so the second run compiles nothing (reproduce's tuned section)."""
+    ref = jm.setpoint(5.76, 15.0)
+    run = lambda g: jm.simulate(SC, g, ref, [4.712], [0.0], 0.037, 1e-3, save_every=1)  # noqa: E731
+    before = _rollout._cache_size()
+    paper_gains = run(jm.Gains(eps=0.05))
+    compiled = _rollout._cache_size()
+    tuned = run(jm.Gains(Lambda=jnp.asarray(5.5), K=jnp.asarray(30.0), eps=jnp.asarray(0.1), alpha_bar=np.float64(1.2),
+                         alpha=jnp.asarray(1.0)))
+    assert compiled == before + 1 and _rollout._cache_size() == compiled
+    assert float(jnp.abs(tuned.q - paper_gains.q).max()) > 0  # other gains, another run of the same program
+
+
 def test_references_quintic_and_periodic():
     q = jm.reference.evaluate(jm.quintic(4.712, 5.76, 0.5), 0.25)
     np.testing.assert_allclose(q[0], 0.5 * (4.712 + 5.76))
