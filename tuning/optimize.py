@@ -30,10 +30,10 @@ continues bit-for-bit.
 Several devices, several processes: the training batch is one global array over a 1-D mesh of
 ``jax.devices()`` (padded to a multiple of the device count with copies of the last plant, which
 the loss leaves out), so each device runs its share of the plants and the batch loss and its
-gradient are one ``jit`` whose sum over plants is XLA's all-reduce (a nominal run, one plant, stays on one device).  Under ``jax.distributed``
-(:func:`jaxmech.distributed.initialize`) every process runs the same optimiser on the same
-(replicated) iterate; only process 0 writes the checkpoint, and processes started for another run
-(the configuration hash) are refused before the first step.  A non-finite loss or gradient stops the run with
+gradient are one ``jit`` whose sum over plants is XLA's all-reduce (a nominal run, one plant, stays on
+one device).  Under ``jax.distributed`` (:func:`jaxmech.distributed.initialize`) every process runs the
+same optimiser on the same (replicated) iterate; only process 0 writes the checkpoint, and processes
+started for another run (the configuration hash) are refused before the first step.  A non-finite loss or gradient stops the run with
 :class:`TuningError`, leaving the last good checkpoint in place.
 """
 
@@ -384,10 +384,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     z_like = np.asarray(z)
     if replicated is not None:  # the iterate and the optimiser's state: the same on every device
         z, state = distributed.to_global(jax.tree_util.tree_map(np.asarray, (z, state)), replicated)
-    if start < steps:  # the first step's program traced here, so that its compilation (no GIL) is what runs beside:
-        widen = surrogate.widening(start)
+    if start < steps:  # the first step's program traced here, so that what runs beside the thread below is its
+        widen = surrogate.widening(start)  # compilation (without the GIL), not its tracing
         value_and_grad.lower(z, None if widen == 1.0 else jnp.asarray(widen), draws)
-    # the loss at dt/4 that checks the result, traced and compiled beside the tuning steps' compilation
+    # the loss at dt/4 that checks the result, traced and compiled on a thread (no collective runs there)
     at_refined = in_background(lambda: _refined_loss(check_loss, dt, draws, replicated, z_like))
     batch_size = n_plants * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
     # forward mode: n jvps, each a rollout and its tangent; reverse mode counted as 3 rollouts (its measured cost
