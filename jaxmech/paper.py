@@ -114,15 +114,16 @@ class Case:
     def gains(self) -> Gains:
         return Gains(eps=self.eps)
 
-    def run(self, refine: int = 1) -> tuple[Mechanism, Gains, Trajectory]:
+    def run(self, refine: int = 1, compiler_options: dict | None = None) -> tuple[Mechanism, Gains, Trajectory]:
         """The case at its step ``dt / refine`` (``refine > 1``: the check that its figures are converged), sampled
-        every :data:`SAVE_DT`, with its :attr:`integrator` (the check at ``dt / refine`` uses the same one)."""
+        every :data:`SAVE_DT`, with its :attr:`integrator` (the check at ``dt / refine`` uses the same one);
+        ``compiler_options`` as :func:`jaxmech.simulate`'s."""
         mech = mechanism(self.mechanism)
         loads = Loads(coulomb=np.array([TOGGLE_FRICTION, 0.0])) if self.friction else None
         dt = self.dt / refine
         traj = simulate(mech, self.gains, reference(mech), t_final=T_FINAL, dt=dt,
                         save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads, integrator=self.integrator,
-                        traced_stride=True)  # the refined run shares the compilation
+                        traced_stride=True, compiler_options=compiler_options)  # the refined run shares the compilation
         return mech, self.gains, traj
 
 

@@ -121,10 +121,8 @@ def save_stride(t_final: float, dt: float, save_dt: float) -> int:
     return k
 
 
-@partial(jax.jit, static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check",
-                                   "group_checks"))
-def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every, checkpoint, fuse, step_check=True,
-             group_checks=False):
+def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every, checkpoint, fuse,
+                     step_check=True, group_checks=False):
     """``n_save`` samples, each ``save_every`` steps of ``dt`` apart; ``save_every=None``: ``stride`` steps apart, a
     traced whole number (the blocks in a ``fori_loop``), so runs with the same ``n_save`` share one compilation.
     ``group_checks``: the loop layout for one run (below), the same trajectory and status."""
@@ -265,6 +263,16 @@ def _rollout(system, q0, qd0, dt, stride=None, *, integrator, n_save, save_every
     return out, status, t_status, jnp.where(unstable, rate, 0.0), jnp.where(unstable, safe, jnp.inf)
 
 
+_ROLLOUT_STATIC = ("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check", "group_checks")
+_rollout = jax.jit(_rollout_program, static_argnames=_ROLLOUT_STATIC)
+
+
+@cache
+def _rollout_compiled_with(options: tuple):
+    """:func:`_rollout` compiled with the XLA options ``options`` (sorted ``(name, value)`` pairs)."""
+    return jax.jit(_rollout_program, static_argnames=_ROLLOUT_STATIC, compiler_options=dict(options))
+
+
 BATCH_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 """XLA options for a batch of rollouts (``vmap``) compiled for the CPU: 512-bit vectors (AVX-512 where the CPU
 has it).  Measured (``benchmarks/lean_vs_array.py``, 2 host devices, loaded machine): 1.4–1.6× the
@@ -302,6 +310,44 @@ def batch_compiler_options(fused: bool = False, integrator: str = "rk4") -> dict
     if fused and integrator not in integrators.IMPLICIT:
         options.update({k: v for k, v in FUSED_BATCH_COMPILER_OPTIONS.items() if _xla_accepts(k, v)})
     return options
+
+
+QUICK_COMPILER_OPTIONS = {
+    "xla_disable_hlo_passes": "while-loop-invariant-code-motion,simplify-while-loops",
+    "xla_backend_optimization_level": 0,
+    "xla_cpu_use_fusion_emitters": False,
+}
+"""XLA:CPU options for a program that runs for less time than it takes to compile: without the two while-loop
+passes that dominate the compilation of the nested loops of :func:`jaxmech.integrators.exprb43_sat` (its edge
+search inside the time loop), LLVM without its optimisations and the elemental emitters (the options the test suite
+compiles with, ``tests/conftest.py``).  ``jaxmech reproduce`` compiles its cases, its robustness studies of at most
+:data:`jaxmech.apps.reproduce.QUICK_DRAWS` draws and its short tuning runs with them.
+
+Measured 2026-12-23 on the 2-core machine (one-off scripts; ``benchmarks/results/2026-12-23-quick-compile/``):
+
+* XLA's pass timings (``TF_CPP_VMODULE=hlo_pass_pipeline=1``) for the quick-return's forward-mode tuning gradient
+  (29,000 HLO operations before optimisation): of its HLO passes, while-loop-invariant code motion and the while-loop
+  simplifier, run again and again inside the simplification pipeline, took the largest shares; its compilation
+  56 → 45 s without them, 34 s with all three options;
+* the quick-return's 32-draw robustness study: compiled and run 66 → 55 s, but its run (32 draws and the check of 16
+  at dt/4) 2.6 → 9.4 s: past about 80 draws the default compiles the faster program overall;
+* ``jaxmech reproduce`` back to back with empty caches: 222 s wall, 383 s CPU before, 161 s and 251 s with these
+  options, 178 s and 276 s without the LLVM level; every figure of its report the same."""
+
+
+def quick_compiler_options() -> dict | None:
+    """:data:`QUICK_COMPILER_OPTIONS` that this XLA knows, on the CPU backend (``None`` on others)."""
+    if jax.default_backend() != "cpu":
+        return None
+    return {k: v for k, v in QUICK_COMPILER_OPTIONS.items() if _xla_accepts(k, v)}
+
+
+def merged_options(*options: dict | None) -> dict | None:
+    """The union of XLA option dicts (later ones win; ``None`` entries skipped), ``None`` if empty."""
+    out = {}
+    for o in options:
+        out.update(o or {})
+    return out or None
 
 
 def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "rk4", *, gains: Gains | None = None,
@@ -400,6 +446,7 @@ def simulate(
     fuse: bool | None = None,
     step_check: bool = True,
     traced_stride: bool = False,
+    compiler_options: dict | None = None,
 ) -> Trajectory:
     """Simulate the closed loop ``plant + SMC`` from ``(q0, q̇0)`` for ``t_final`` seconds.
 
@@ -436,6 +483,9 @@ def simulate(
             ``lax.fori_loop``), so runs that differ only in ``dt`` and ``save_every`` with the same number
             of samples share one compilation, as the step check at ``dt / 4`` does
             (:func:`jaxmech.converged_simulation`).  Forward-mode derivatives only (a while loop).
+        compiler_options: XLA options for the run's compilation (as ``jax.jit``'s), e.g.
+            :func:`quick_compiler_options` for a run that is short beside its compilation.  Only for a call
+            outside ``jit``/``vmap`` (inside them the enclosing compilation's options apply).
 
     Returns:
         :class:`Trajectory` with ``t_final/dt/save_every + 1`` samples (``t = 0`` included).
@@ -474,7 +524,7 @@ def simulate(
     return closed_loop_rollout(plant, gains, reference, q0, qd0, np.asarray(float(dt), dtype), n_steps // save_every + 1,
                                np.asarray(save_every, np.int32) if traced_stride else save_every, controller=controller,
                                loads=loads, regressor=regressor, switching=switching, integrator=integrator,
-                               checkpoint=checkpoint, fuse=fuse, step_check=step_check)
+                               checkpoint=checkpoint, fuse=fuse, step_check=step_check, compiler_options=compiler_options)
 
 
 def fused_by_default(mech: Mechanism) -> bool:
@@ -491,18 +541,19 @@ def fused_by_default(mech: Mechanism) -> bool:
 
 def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_every, *, controller=None, loads=None,
                         regressor="reference", switching="sat", integrator="rk4", checkpoint=False, fuse=None,
-                        step_check=True) -> Trajectory:
+                        step_check=True, compiler_options=None) -> Trajectory:
     """The rollout behind :func:`simulate`, without its checks: ``n_save`` samples ``save_every`` steps of ``dt``
     apart (``dt`` may be traced; ``save_every`` a Python int, or a traced integer array: then the runs with the
     same ``n_save`` share one compilation, forward-mode derivatives only).  For callers that have checked
-    the inputs themselves (:func:`jaxmech.monte_carlo`)."""
+    the inputs themselves (:func:`jaxmech.monte_carlo`); ``compiler_options`` as :func:`simulate`'s."""
     shared = controller is not None and same_kinematics(plant, controller)  # a model differing only in masses
     system = ClosedLoop(plant, controller, gains, reference, loads, regressor, switching, shared)
     static = isinstance(save_every, (int, np.integer))
     fuse = fused_by_default(plant) if fuse is None else bool(fuse)
     # a direct call (no jit, vmap or derivative around it) runs one plant: the layout that is faster for one run
     direct = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((system, q0, qd0, dt, save_every)))
-    out, status, t_status, status_rate, safe_dt = _rollout(
+    rollout = _rollout if not compiler_options else _rollout_compiled_with(tuple(sorted(compiler_options.items())))
+    out, status, t_status, status_rate, safe_dt = rollout(
         system, q0, qd0, dt, None if static else save_every, integrator=integrator, n_save=n_save,
         save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
         group_checks=direct,

@@ -67,6 +67,15 @@ def test_same_samples_on_two_devices(tmp_path):
         np.testing.assert_allclose(two["metric_" + k], v, rtol=0, atol=1e-12, equal_nan=True)
 
 
+def test_compiler_options_give_the_same_study():
+    """A study compiled with :func:`jaxmech.quick_compiler_options` (reproduce's small studies): the same samples."""
+    plain = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, **KW)
+    quick = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, compiler_options=jm.quick_compiler_options(),
+                           **KW)
+    _same(plain, quick)
+    assert quick.ok.all()
+
+
 def test_failures_are_isolated_and_reported():
     """Rod lengths ±80 %: some rods are shorter than the crank and cannot assemble at θ = 4.712."""
     spread = jm.Spread(relative={"l": 0.8})

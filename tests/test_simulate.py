@@ -10,7 +10,7 @@ import pytest
 import jaxmech as jm
 from reference import paper_models
 from jaxmech.model import Mechanism
-from jaxmech.simulate import _rollout
+from jaxmech.simulate import QUICK_COMPILER_OPTIONS, _rollout, _rollout_compiled_with
 
 SC = jm.mechanism("slider_crank")
 
@@ -249,6 +249,23 @@ def test_gains_as_python_numbers_and_as_arrays_share_one_compilation():
                          alpha=jnp.asarray(1.0)))
     assert compiled == before + 1 and _rollout._cache_size() == compiled
     assert float(jnp.abs(tuned.q - paper_gains.q).max()) > 0  # other gains, another run of the same program
+
+
+def test_quick_compiler_options_compile_another_program_with_the_same_run():
+    """``compiler_options`` (reproduce's short runs): a program of its own, the same run to round-off."""
+    options = jm.quick_compiler_options()
+    assert options and set(options) <= set(QUICK_COMPILER_OPTIONS)
+    ref = jm.setpoint(5.76, 15.0)
+    run = lambda **kw: jm.simulate(SC, jm.Gains(), ref, [4.712], [0.0], 0.041, 1e-3, **kw)  # noqa: E731
+    variant = _rollout_compiled_with(tuple(sorted(options.items())))
+    before, before_variant = _rollout._cache_size(), variant._cache_size()
+    quick = run(compiler_options=options)
+    assert variant._cache_size() == before_variant + 1 and _rollout._cache_size() == before
+    plain = run()
+    assert quick.status_message() == plain.status_message() == "ok"
+    np.testing.assert_allclose(quick.q, plain.q, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(quick.tau, plain.tau, rtol=1e-11, atol=1e-12)
+    assert float(jnp.abs(quick.q[-1] - quick.q[0]).max()) > 1e-3  # a run that moves
 
 
 def test_references_quintic_and_periodic():

@@ -283,7 +283,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
          t_final: float = 2.0, dt: float = 1e-3, out_dir=None, resume: bool = False, checkpoint_every: int = 5,
          progress: Callable[[dict], None] | None = None, move_time: float | None = None,
          sample_clip: float | None = None, switching: str = "sat", surrogate: Surrogate | None = None,
-         integrator: str = "rk4") -> TuneResult:
+         integrator: str = "rk4", compiler_options: dict | None = None) -> TuneResult:
     """Tune ``names`` of ``init`` (default: the paper's gains) against ``objective`` with optax.
 
     ``progress`` is called with each step's history record (``step``, ``loss``, ``grad_norm``,
@@ -320,6 +320,9 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     ``integrator`` steps every rollout (default RK4).  ``"exprb43_sat"`` follows a thin ``sat`` layer at long steps
     (``docs/integrators.md``; no floor along the reference, :meth:`Surrogate.floor`); it takes forward-mode gradients
     (``integrators.FORWARD_ONLY``).
+
+    ``compiler_options``: XLA options for every program the run compiles (as ``jax.jit``'s), e.g.
+    :func:`jaxmech.quick_compiler_options` for a few steps, short beside their compilation.
     """
     names = tuple(names)
     bounds, mode = check_options(mech, names, bounds, steps, spread, batch, risk, cvar_alpha, mode, sample_clip, integrator)
@@ -334,25 +337,26 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
                                  switching=switching, surrogate=surrogate, move_time=move_time, with_status=True,
                                  plants=n_plants, integrator=integrator)
     # the jitted functions take the batch as an argument (a global array is no constant to close over)
+    jit = functools.partial(jax.jit, compiler_options=compiler_options)
     if sample_clip is None and mode == "forward":
-        value_and_grad = jax.jit(lambda z, w, d: (lambda g, aux: (aux[0], g, 0, _not_ok(aux[1])))(
+        value_and_grad = jit(lambda z, w, d: (lambda g, aux: (aux[0], g, 0, _not_ok(aux[1])))(
             *jacobian_by_directions(_and_value(functools.partial(loss, batch=d)))(z, w)))
     elif sample_clip is None:
-        value_and_grad = jax.jit(lambda z, w, d: (lambda aux, g: (aux[0], g, 0, _not_ok(aux[1])))(
+        value_and_grad = jit(lambda z, w, d: (lambda aux, g: (aux[0], g, 0, _not_ok(aux[1])))(
             *jax.value_and_grad(functools.partial(loss, batch=d), has_aux=True)(z, w)))
     else:
-        value_and_grad = jax.jit(lambda z, w, d: _clipped_value_and_grad(functools.partial(per_sample, batch=d), risk,
-                                                                         cvar_alpha, sample_clip)(z, w))
+        value_and_grad = jit(lambda z, w, d: _clipped_value_and_grad(functools.partial(per_sample, batch=d), risk,
+                                                                     cvar_alpha, sample_clip)(z, w))
     check_loss = functools.partial(make_loss, mech, objective, reference, names, bounds, init, draws, t_final=t_final,
                                    risk=risk, cvar_alpha=cvar_alpha, friction=friction, switching=switching,
                                    surrogate=surrogate, move_time=move_time, with_status=True, plants=n_plants,
                                    integrator=integrator)
     opt = optimizer or default_optimizer()
     if isinstance(opt, optax.GradientTransformationExtraArgs):  # line searches (optax.lbfgs) call the loss themselves
-        update = jax.jit(lambda g, state, z, val, d: opt.update(g, state, z, value=val, grad=g,
-                                                                value_fn=lambda z_: loss(z_, None, d)[0]))
+        update = jit(lambda g, state, z, val, d: opt.update(g, state, z, value=val, grad=g,
+                                                            value_fn=lambda z_: loss(z_, None, d)[0]))
     else:
-        update = jax.jit(lambda g, state, z, val, d: opt.update(g, state, z))
+        update = jit(lambda g, state, z, val, d: opt.update(g, state, z))
     z = gainparams.from_gains(init, names, bounds, move_time)
     state = initial_state(opt, z)
     if surrogate.widen_steps and optax.tree_utils.tree_get(state, "num_linesearch_steps", default=None) is not None:
@@ -388,7 +392,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
         widen = surrogate.widening(start)  # compilation (without the GIL), not its tracing
         value_and_grad.lower(z, None if widen == 1.0 else jnp.asarray(widen), draws)
     # the loss at dt/4 that checks the result, traced and compiled on a thread (no collective runs there)
-    at_refined = in_background(lambda: _refined_loss(check_loss, dt, draws, replicated, z_like))
+    at_refined = in_background(lambda: _refined_loss(check_loss, dt, draws, replicated, z_like, jit))
     batch_size = n_plants * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
     # forward mode: n jvps, each a rollout and its tangent; reverse mode counted as 3 rollouts (its measured cost
     # is higher: benchmarks/run.py's gradient rows)
@@ -441,7 +445,7 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     except Exception:  # the run's own error, once the compilation beside it has ended (not in mid-compilation at exit)
         at_refined(raise_error=False)
         raise
-    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated, at_refined())
+    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated, at_refined(), jit)
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
     best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
     rho = surrogate.floor(mech, best_ref, dt, integrator)
@@ -455,15 +459,15 @@ def _placed(z, replicated):
     return z if replicated is None else distributed.to_global(np.asarray(z), replicated)
 
 
-def _refined_loss(make_checked_loss, dt, draws=None, replicated=None, z=None):
-    """``(z, batch) -> (loss, status)`` at ``dt / 4`` with the same law (its ``ε`` floor for ``dt``), jitted;
-    compiled ahead for iterates like ``z`` when one is given.  ``make_checked_loss(dt=…)`` builds the loss."""
+def _refined_loss(make_checked_loss, dt, draws=None, replicated=None, z=None, jit=jax.jit):
+    """``(z, batch) -> (loss, status)`` at ``dt / 4`` with the same law (its ``ε`` floor for ``dt``), jitted (by
+    ``jit``); compiled ahead for iterates like ``z`` when one is given.  ``make_checked_loss(dt=…)`` builds the loss."""
     refined_loss = make_checked_loss(dt=dt / convergence.REFINE, floor_dt=dt)[0]
-    jitted = jax.jit(lambda z_, d: refined_loss(z_) if d is None else refined_loss(z_, None, d))
+    jitted = jit(lambda z_, d: refined_loss(z_) if d is None else refined_loss(z_, None, d))
     return jitted if z is None else jitted.lower(_placed(z, replicated), draws).compile()
 
 
-def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated=None, compiled=None):
+def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated=None, compiled=None, jit=jax.jit):
     """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose loss at
     ``dt / 4`` agrees with its loss at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
     :data:`STEP_CHECK_CANDIDATES` best; the best of them, marked not converged, when none does.
@@ -472,19 +476,19 @@ def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated
     the history); without history, the initial one.  One compilation: the loss at ``dt / 4`` (``compiled``: that
     program already compiled, :func:`_refined_loss`).  ``make_checked_loss(dt=…)`` builds the loss, jitted with
     ``draws`` as its argument (``None``: the loss's own plants); ``replicated``: where an iterate goes (several
-    devices).
+    devices); ``jit`` compiles the programs.
     """
     final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
     ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
     refined_dt = dt / convergence.REFINE
-    at_refined_jit = compiled or _refined_loss(make_checked_loss, dt)
+    at_refined_jit = compiled or _refined_loss(make_checked_loss, dt, jit=jit)
     place = functools.partial(_placed, replicated=replicated)
     at_refined = lambda z: at_refined_jit(place(z), draws)  # noqa: E731
     if ranked:
         candidates = [(h["step"], jnp.asarray(h["z"]), h["loss"], h.get("not_ok", 0)) for h in ranked]
     else:
         coarse_loss = make_checked_loss(dt=dt)[0]
-        value, status = jax.jit(lambda z, d: coarse_loss(z) if d is None else coarse_loss(z, None, d))(place(z_last), draws)
+        value, status = jit(lambda z, d: coarse_loss(z) if d is None else coarse_loss(z, None, d))(place(z_last), draws)
         candidates = [(None, z_last, float(value), int(np.sum(distributed.to_host(status) != jm.Status.OK)))]
     rejected = []
     for step, z, coarse, not_ok in candidates:

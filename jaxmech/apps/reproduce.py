@@ -29,7 +29,7 @@ from ..io import ensure_writable_dir, write_json, write_text
 from ..mechanisms import PAPER_MECHANISMS, mechanism
 from ..montecarlo import STEP_CHECK_SAMPLES, monte_carlo
 from ..paper import CASES, LAMBDA_D, SAVE_DT, T_FINAL
-from ..simulate import save_stride, simulate
+from ..simulate import quick_compiler_options, save_stride, simulate
 from ..terms import model_terms
 from .animate import animate
 from .plotting import panel_figure
@@ -255,13 +255,24 @@ def _nan_for_none(stats: dict) -> dict:
     return {k: (float("nan") if v is None else v) for k, v in stats.items()}
 
 
+QUICK_DRAWS = 64
+"""Robustness studies of at most this many draws, tunings of at most :data:`QUICK_TUNE_STEPS` steps and every case are
+compiled with :func:`jaxmech.quick_compiler_options`: they run for less time than they compile (measured:
+:data:`jaxmech.simulate.QUICK_COMPILER_OPTIONS`)."""
+QUICK_TUNE_STEPS = 16
+
+
+def _quick(short: bool) -> dict | None:
+    return quick_compiler_options() if short else None
+
+
 def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None):
     """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller, at
     ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) with :data:`jaxmech.paper.ROBUST_INTEGRATOR`."""
     mech = mechanism(name)
     return monte_carlo(mech, gains, paper.reference(mech), paper.robustness_spread(mech), draws, seed=0,
                        t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT,
-                       integrator=paper.ROBUST_INTEGRATOR[name])
+                       integrator=paper.ROBUST_INTEGRATOR[name], compiler_options=_quick(draws <= QUICK_DRAWS))
 
 
 def _robustness(draws: int, progress) -> dict:
@@ -299,7 +310,8 @@ def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
     progress(f"tuning {name}: {tune_steps} Adam steps on the paper objective (nominal plant, {TUNE_T_FINAL:g} s at "
              f"dt = {paper.ROBUST_DT[name]:g} s, {paper.ROBUST_INTEGRATOR[name]}) ...")
     res = tune(mech, objective, paper.reference(mech), names=TUNED_NAMES, init=gains, steps=tune_steps,
-               t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name], integrator=paper.ROBUST_INTEGRATOR[name])
+               t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name], integrator=paper.ROBUST_INTEGRATOR[name],
+               compiler_options=_quick(tune_steps <= QUICK_TUNE_STEPS))
     return res.gains, (f"best of {tune_steps} steps of `tuning.tune` (paper objective, torque limit = the paper gains' "
                        f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
 
@@ -313,7 +325,7 @@ def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dic
     # tuned gains may need a finer step than the paper's: the one at which their figures are converged
     traj, check = convergence.converged_simulation(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
                                                    save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
-                                                   integrator=case.integrator)
+                                                   integrator=case.integrator, compiler_options=_quick(True))
     row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
            "paper_step_check": cases[name]["step_check"],
            "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
@@ -413,9 +425,9 @@ def _case(i, case, progress):
     """``(run, metrics)`` of case ``i`` of :data:`jaxmech.paper.CASES`, its figures checked at a quarter of the step."""
     t0 = time.perf_counter()
     progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s ({case.integrator}), {T_FINAL:g} s ...")
-    mech, gains, traj = case.run()
+    mech, gains, traj = case.run(compiler_options=_quick(True))
     s = metrics.summary(traj)
-    fine = case.run(refine=convergence.REFINE)[2]  # every figure checked against a quarter of the step
+    fine = case.run(refine=convergence.REFINE, compiler_options=_quick(True))[2]  # every figure checked at dt/4
     check = convergence.compare(s, metrics.summary(fine), case.dt, case.dt / convergence.REFINE,
                                 float(traj.t[1] - traj.t[0]), status=traj.status)
     s["step_check"] = check.as_dict()
