@@ -331,6 +331,8 @@ Measured 2026-12-23 on the 2-core machine (one-off scripts; ``benchmarks/results
   56 → 45 s without them, 34 s with all three options;
 * the quick-return's 32-draw robustness study: compiled and run 66 → 55 s, but its run (32 draws and the check of 16
   at dt/4) 2.6 → 9.4 s: past about 80 draws the default compiles the faster program overall;
+* reproduce's tuning of the quick-return (nominal plant, 1.5 s at 1 ms, ``exprb43_sat``, forward mode), on a loaded
+  machine: 8 Adam steps 89.7 → 65.4 s, 24 steps 103.9 → 69.2 s (the steps themselves too short to tell apart);
 * ``jaxmech reproduce`` back to back with empty caches: 222 s wall, 383 s CPU before, 161 s and 251 s with these
   options, 178 s and 276 s without the LLVM level; every figure of its report the same."""
 
