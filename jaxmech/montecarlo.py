@@ -52,7 +52,7 @@ from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
 from .simulate import (MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, fused_by_default,
-                       merged_options, save_stride, suggested_dt)
+                       save_stride, suggested_dt)
 from .status import Status
 
 CANDIDATES = 32
@@ -236,8 +236,8 @@ def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, sw
     if mesh.devices.size > 1:
         batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 6 + (P("batch"),) * 4, out_specs=P("batch"),
                                 check_vma=False)
-    return jax.jit(batched, compiler_options=merged_options(batch_compiler_options(fused_by_default(nominal), integrator),
-                                                            dict(option_items)))
+    options = {**(batch_compiler_options(fused_by_default(nominal), integrator) or {}), **dict(option_items)}
+    return jax.jit(batched, compiler_options=options or None)
 
 
 def monte_carlo(

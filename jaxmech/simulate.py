@@ -263,14 +263,15 @@ def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, sa
     return out, status, t_status, jnp.where(unstable, rate, 0.0), jnp.where(unstable, safe, jnp.inf)
 
 
-_ROLLOUT_STATIC = ("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check", "group_checks")
-_rollout = jax.jit(_rollout_program, static_argnames=_ROLLOUT_STATIC)
-
-
 @cache
-def _rollout_compiled_with(options: tuple):
-    """:func:`_rollout` compiled with the XLA options ``options`` (sorted ``(name, value)`` pairs)."""
-    return jax.jit(_rollout_program, static_argnames=_ROLLOUT_STATIC, compiler_options=dict(options))
+def _rollout_compiled_with(options: tuple = ()):
+    """:func:`_rollout_program` jitted with the XLA options ``options`` (sorted ``(name, value)`` pairs)."""
+    return jax.jit(_rollout_program, compiler_options=dict(options) or None,
+                   static_argnames=("integrator", "n_save", "save_every", "checkpoint", "fuse", "step_check",
+                                    "group_checks"))
+
+
+_rollout = _rollout_compiled_with()
 
 
 BATCH_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
@@ -342,14 +343,6 @@ def quick_compiler_options() -> dict | None:
     if jax.default_backend() != "cpu":
         return None
     return {k: v for k, v in QUICK_COMPILER_OPTIONS.items() if _xla_accepts(k, v)}
-
-
-def merged_options(*options: dict | None) -> dict | None:
-    """The union of XLA option dicts (later ones win; ``None`` entries skipped), ``None`` if empty."""
-    out = {}
-    for o in options:
-        out.update(o or {})
-    return out or None
 
 
 def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "rk4", *, gains: Gains | None = None,
@@ -554,8 +547,7 @@ def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_
     fuse = fused_by_default(plant) if fuse is None else bool(fuse)
     # a direct call (no jit, vmap or derivative around it) runs one plant: the layout that is faster for one run
     direct = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((system, q0, qd0, dt, save_every)))
-    rollout = _rollout if not compiler_options else _rollout_compiled_with(tuple(sorted(compiler_options.items())))
-    out, status, t_status, status_rate, safe_dt = rollout(
+    out, status, t_status, status_rate, safe_dt = _rollout_compiled_with(tuple(sorted((compiler_options or {}).items())))(
         system, q0, qd0, dt, None if static else save_every, integrator=integrator, n_save=n_save,
         save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
         group_checks=direct,
