@@ -566,7 +566,8 @@ def exprb43_sat(f, t, x, dt):
         def newton(_, c):  # safeguarded: a step outside the bracket [lo, hi] (a sign change of g) bisects it
             lo, hi, u, y, gu, dgu = c
             un = u - gu / jnp.where(dgu != 0, dgu, 1.0)
-            un = jnp.where((un > lo) & (un < hi) & (dgu != 0), un, 0.5 * (lo + hi))
+            # an iterate on an end of the bracket is kept: Newton converged there to rounding
+            un = jnp.where((un >= lo) & (un <= hi) & (dgu != 0), un, 0.5 * (lo + hi))
             yn, gn, dgn = g(un)
             right = jnp.sign(gn) == jnp.sign(g_lo)  # the root is in [un, hi]
             return jnp.where(right, un, lo), jnp.where(right, hi, un), un, yn, gn, dgn

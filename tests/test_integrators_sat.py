@@ -127,6 +127,20 @@ def test_a_step_that_jumps_the_whole_layer_is_split():
     assert float(v_plain[0]) > EPS  # the plain step stays above the layer
 
 
+def test_an_edge_newton_lands_on_exactly_is_kept():
+    """Dyadic numbers make the saturated piece's σ/ε exactly linear in the step fraction, so Newton's first iterate is
+    the edge itself (u = 1/2) and the next one lands on the bracket's end: kept there, the split step is exact.  (A
+    strict bracket test bisected it away, and the step ended 3e-5 relative off.)"""
+    gain, layer, h = 8.0, 2.0**-6, 2.0**-10
+    v0 = layer + gain * h / 2  # enters the layer half-way through the step
+    rhs = _toy_with_layer(gain, layer)
+    q, v = jax.jit(lambda: integrators.exprb43_sat(rhs, 0.0, (jnp.zeros(1), jnp.full(1, v0)), h))()
+    t1 = h / 2
+    decay = np.exp(-gain * (h - t1) / layer)
+    np.testing.assert_allclose(float(v[0]), layer * decay, rtol=1e-13)
+    np.testing.assert_allclose(float(q[0]), v0 * t1 - gain * t1**2 / 2 + layer**2 / gain * (1 - decay), rtol=1e-13)
+
+
 def test_heavy_quick_return_plant_flies_through_the_layer_at_1ms():
     """The quick-return with every mass +20 % under the nominal controller crosses the whole layer in about 2 µs at
     t = 0.437 s and twice more by 0.56 s: exprb43_sat at 1 ms within 1e-6 rad of RK4 at 1 µs over 0.6 s (measured
