@@ -363,6 +363,7 @@ def phi_coefficients(m, d2, kmax: int) -> list:
     the eigenvalues nearly coincide and ``C, S`` come from their Taylor series in ``d²``
     about ``m`` instead (relative error ``O(d⁴)``).  Real scalar arithmetic only.
     """
+    m, d2 = jnp.asarray(m), jnp.asarray(d2)  # arrays: `~` of a Python bool is its bitwise complement
     confluent = jnp.abs(d2) < (_CONFLUENT * jnp.maximum(1.0, jnp.abs(m))) ** 2
     real = d2 > 0
     d = jnp.sqrt(jnp.where(confluent | ~real, 1.0, d2))

@@ -39,3 +39,13 @@ def test_phi_coefficients_match_the_block_exponential(fq, fv):
     for k, ((C, S), want) in enumerate(zip(coef, _reference(Z, KMAX))):
         got = float(C) * np.eye(2) + float(S) * N
         assert np.abs(got - want).max() <= 1e-13 * np.abs(want).max(), (k, got, want)
+
+
+def test_phi_coefficients_of_python_numbers_are_those_of_arrays():
+    """Called eagerly with Python floats (where ``~`` of a bool is its bitwise complement) it gives what it gives
+    under ``jit``, on a real pair, a complex pair and a double eigenvalue."""
+    for fq, fv in ((-2.0e2, -1.35e3), (-5.0, -0.3), (-0.25, -1.0)):
+        m = 0.5 * fv
+        eager = integrators.phi_coefficients(m, m * m + fq, KMAX)
+        traced = jax.jit(lambda m, d2: integrators.phi_coefficients(m, d2, KMAX))(m, m * m + fq)
+        np.testing.assert_allclose(np.asarray(eager), np.asarray(traced), rtol=1e-15, atol=0)
