@@ -1,6 +1,6 @@
 """φ-functions of the exponential integrators against scipy's ``expm`` of the augmented block matrix.
 
-``expm([[Z, I, 0, …], [0, 0, I, …], …, [0, …, 0]])`` holds ``φ_1(Z) … φ_p(Z)`` in its first block row (Sidje,
+``expm([[Z, I, 0, …], [0, 0, I, …], …, [0, …, 0]])`` holds ``φ_0(Z) … φ_p(Z)`` in its first block row (Sidje,
 *ACM TOMS* 24, 1998): an independent reference for :func:`jaxmech.integrators.phi_coefficients`, the closed form
 for a ``2×2`` ``Z`` that every one-degree-of-freedom exponential step uses, on eigenvalues real, complex, double,
 nearly double, far apart (stiff) and unstable.
