@@ -52,7 +52,7 @@ from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
 from .simulate import (MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, fused_by_default,
-                       save_stride, suggested_dt)
+                       option_items, save_stride, suggested_dt)
 from .status import Status
 
 CANDIDATES = 32
@@ -207,13 +207,13 @@ def summarize(result: MonteCarloResult) -> dict:
 
 @functools.lru_cache(maxsize=16)
 def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, switching, regressor, has_friction,
-                    has_force, mesh, envelope_stride, option_items=()):
+                    has_force, mesh, envelope_stride, extra_options=()):
     """The jitted (and sharded) chunk runner for one static configuration.
 
     Gains, reference, initial state, the step and the steps between samples are traced arguments, so
     studies that differ only in them (the paper's and the tuned gains, say, or a study and its step check
     at dt/4 on as many samples) share one compilation.  The nominal parameters (``nominal_items``, sorted
-    ``(name, value)`` pairs) stay constants the trace can fold.  ``option_items``: XLA options (sorted pairs) on top
+    ``(name, value)`` pairs) stay constants the trace can fold.  ``extra_options``: XLA options (sorted pairs) on top
     of :func:`jaxmech.batch_compiler_options`.
     """
     nominal = Mechanism(geometry, formulation, dict(nominal_items))
@@ -236,7 +236,7 @@ def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, sw
     if mesh.devices.size > 1:
         batched = jax.shard_map(batched, mesh=mesh, in_specs=(P(),) * 6 + (P("batch"),) * 4, out_specs=P("batch"),
                                 check_vma=False)
-    options = {**(batch_compiler_options(fused_by_default(nominal), integrator) or {}), **dict(option_items)}
+    options = {**(batch_compiler_options(fused_by_default(nominal), integrator) or {}), **dict(extra_options)}
     return jax.jit(batched, compiler_options=options or None)
 
 
@@ -327,7 +327,7 @@ def monte_carlo(
     run_chunk = _chunk_function(mech.geometry, mech.formulation, tuple(sorted((k, float(v)) for k, v in mech.params.items())),
                                 n_saved, integrator, switching, regressor, spread.friction is not None,
                                 spread.slider_force is not None, mesh, envelope_stride,
-                                tuple(sorted((compiler_options or {}).items())))
+                                option_items(compiler_options))
     # shared by every sample: host values, replicated over the mesh (on every process alike)
     shared = jax.tree_util.tree_map(np.asarray, (gains, reference, q0, qd0))
     steps = (np.asarray(dt, _precision.float_dtype()), np.asarray(save_every, np.int32))  # dt, steps between samples

@@ -263,6 +263,11 @@ def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, sa
     return out, status, t_status, jnp.where(unstable, rate, 0.0), jnp.where(unstable, safe, jnp.inf)
 
 
+def option_items(compiler_options: dict | None) -> tuple:
+    """XLA options as sorted ``(name, value)`` pairs: hashable, a cache key for the program compiled with them."""
+    return tuple(sorted((compiler_options or {}).items()))
+
+
 @cache
 def _rollout_compiled_with(options: tuple = ()):
     """:func:`_rollout_program` jitted with the XLA options ``options`` (sorted ``(name, value)`` pairs)."""
@@ -547,7 +552,7 @@ def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_
     fuse = fused_by_default(plant) if fuse is None else bool(fuse)
     # a direct call (no jit, vmap or derivative around it) runs one plant: the layout that is faster for one run
     direct = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((system, q0, qd0, dt, save_every)))
-    out, status, t_status, status_rate, safe_dt = _rollout_compiled_with(tuple(sorted((compiler_options or {}).items())))(
+    out, status, t_status, status_rate, safe_dt = _rollout_compiled_with(option_items(compiler_options))(
         system, q0, qd0, dt, None if static else save_every, integrator=integrator, n_save=n_save,
         save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
         group_checks=direct,

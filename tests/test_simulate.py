@@ -10,7 +10,7 @@ import pytest
 import jaxmech as jm
 from reference import paper_models
 from jaxmech.model import Mechanism
-from jaxmech.simulate import QUICK_COMPILER_OPTIONS, _rollout, _rollout_compiled_with
+from jaxmech.simulate import QUICK_COMPILER_OPTIONS, _rollout, _rollout_compiled_with, option_items
 
 SC = jm.mechanism("slider_crank")
 
@@ -257,7 +257,7 @@ def test_quick_compiler_options_compile_another_program_with_the_same_run():
     assert options and set(options) <= set(QUICK_COMPILER_OPTIONS)
     ref = jm.setpoint(5.76, 15.0)
     run = lambda **kw: jm.simulate(SC, jm.Gains(), ref, [4.712], [0.0], 0.041, 1e-3, **kw)  # noqa: E731
-    variant = _rollout_compiled_with(tuple(sorted(options.items())))
+    variant = _rollout_compiled_with(option_items(options))
     before, before_variant = _rollout._cache_size(), variant._cache_size()
     quick = run(compiler_options=options)
     assert variant._cache_size() == before_variant + 1 and _rollout._cache_size() == before
