@@ -15,7 +15,7 @@ derivative is zero there.  Properties that the tuning relies on:
   coefficients give a constant gain (:func:`constant`);
 * ``g`` is twice continuously differentiable in ``x`` inside the domain and linear in the
   coefficients, so its exact gradient is smooth;
-* it is evaluated as a sum over *all* basis functions, elementwise (``abs``, ``max``,
+* it is evaluated as a sum over *all* basis functions, elementwise (comparisons, selects,
   products): no gather at a traced index, so :mod:`jaxmech._scalarize` unrolls and fuses it.
 
 A gain of :class:`jaxmech.Gains` may be a :class:`Schedule` over an independent coordinate
@@ -37,23 +37,38 @@ MIN_COEFFICIENTS = 4
 
 
 def basis(u):
-    """``(B(u), B'(u), B''(u))`` of the cardinal cubic B-spline (support ``|u| < 2``)."""
-    a = jnp.abs(u)
-    p2 = jnp.maximum(2.0 - a, 0.0)
-    p1 = jnp.maximum(1.0 - a, 0.0)
-    sgn = jnp.sign(u)
-    value = (p2 * p2 * p2 - 4.0 * p1 * p1 * p1) / 6.0
-    first = -sgn * (p2 * p2 - 4.0 * p1 * p1) / 2.0
-    second = p2 - 4.0 * p1
-    return value, first, second
+    """``(B(u), B'(u), B''(u))`` of the cardinal cubic B-spline (support ``|u| < 2``).
+
+    Each unit piece is its own cubic in ``u``, a knot ``u = i`` belonging to the piece on its right, so that
+    the derivatives of these three in ``u`` (and in whatever places the knots, such as a spline move's
+    duration) are the right-sided ones at a knot, alike for every basis function.  Written with ``|u|``,
+    ``max`` and ``sign`` instead, automatic differentiation took the derivative of ``|u|`` at 0 as +1, of a
+    ``max`` at a tie as 1/2 and of ``sign`` as 0: at a knot on the step grid the duration derivative of
+    ``q̇_d`` came out 13× too large (``tests/test_schedule.py``).
+    """
+    s, r = u + 2.0, 2.0 - u
+    pieces = ((s * s * s / 6.0, s * s / 2.0, s),  # [-2, -1)
+              ((4.0 - u * u * (6.0 + 3.0 * u)) / 6.0, -u * (2.0 + 1.5 * u), -2.0 - 3.0 * u),  # [-1, 0)
+              ((4.0 - u * u * (6.0 - 3.0 * u)) / 6.0, -u * (2.0 - 1.5 * u), -2.0 + 3.0 * u),  # [0, 1)
+              (r * r * r / 6.0, -r * r / 2.0, r))  # [1, 2)
+    zero = jnp.zeros_like(u)
+
+    def pick(i):
+        out = zero
+        for left, piece in zip((-2.0, -1.0, 0.0, 1.0), pieces):
+            out = jnp.where((u >= left) & (u < left + 1.0), piece[i], out)
+        return out
+
+    return pick(0), pick(1), pick(2)
 
 
 def spline(coefficients, lo, hi, x):
     """``(g(x), g'(x), g''(x))`` of the uniform cubic B-spline with ``coefficients`` over ``[lo, hi]``.
 
     ``lo < hi`` are Python numbers or arrays; ``x`` is a scalar.  The derivatives are zero
-    outside the domain (the spline is held there).  They are exact everywhere; automatic
-    differentiation of ``g'`` in ``x`` is exact except at a knot exactly (``|u|`` at 0).
+    outside the domain (the spline is held there).  They are exact everywhere; so is automatic
+    differentiation of ``g`` and ``g'`` in ``x``, at a knot too, and of ``g''`` (whose slope jumps at a knot) it
+    gives the right-sided value there (:func:`basis`).
     """
     c = jnp.asarray(coefficients)
     n = c.shape[-1]

@@ -40,7 +40,7 @@ def test_spline_matches_de_boor_and_its_derivatives_are_exact():
     xs = np.linspace(LO - 0.2, HI + 0.2, 61)
     vals = np.array([float(schedule.spline(jnp.asarray(c), LO, HI, x)[0]) for x in xs])
     np.testing.assert_allclose(vals, [_de_boor(c, LO, HI, x) for x in xs], rtol=1e-13)
-    inside = np.linspace(LO + 0.01, HI - 0.013, 17)  # off the knots (where autodiff of |u| takes one side)
+    inside = np.linspace(LO + 0.01, HI - 0.013, 17)  # off the knots (at a knot: the next test)
     d1 = jax.vmap(jax.grad(lambda x: schedule.spline(jnp.asarray(c), LO, HI, x)[0]))(jnp.asarray(inside))
     d2 = jax.vmap(jax.grad(lambda x: schedule.spline(jnp.asarray(c), LO, HI, x)[1]))(jnp.asarray(inside))
     _, s1, s2 = jax.vmap(lambda x: schedule.spline(jnp.asarray(c), LO, HI, x))(jnp.asarray(inside))
@@ -106,6 +106,30 @@ def test_scheduled_lambda_gives_the_exact_reference_acceleration():
         q_d, qd_d, qdd_d, _ = evaluate(ref, t)
         naive = qdd_d - lam(q[0]) * (qd - qd_d)
         assert float(jnp.abs(naive - numeric)[0]) > 1e-3
+
+
+def test_derivatives_at_a_knot_exactly_are_exact():
+    """At a knot, where g' and g'' are continuous, autodiff of g and g' gives them, and the duration derivative of a
+    spline move at a knot on the step grid (the tuner's start: knots every 0.05 s, steps of 1 ms) agrees with
+    central differences.  Written with |u| and sign(u), autodiff of g' at a knot lost B''(0) (sign' = 0): q̇_d's
+    duration derivative came out -65 against -5."""
+    c = jnp.asarray(np.random.default_rng(1).uniform(1.0, 9.0, 9))
+    knots = jnp.arange(1.0, 6.0)  # lo = 0, hi = 6, 9 coefficients: unit spacing, knots exactly at the integers
+    g = lambda x: schedule.spline(c, 0.0, 6.0, x)  # noqa: E731
+    _, s1, s2 = jax.vmap(g)(knots)
+    np.testing.assert_allclose(jax.vmap(jax.grad(lambda x: g(x)[0]))(knots), s1, rtol=1e-13)
+    np.testing.assert_allclose(jax.vmap(jax.grad(lambda x: g(x)[1]))(knots), s2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jax.vmap(jax.jacfwd(lambda x: g(x)[1]))(knots), s2, rtol=1e-12, atol=1e-12)
+
+    def move(duration, t):
+        q, qd, _, _ = evaluate(jm.reference.spline(0.0, 1.0, duration, np.arange(1, 8) / 8.0), t)
+        return jnp.concatenate([q, qd])
+
+    T = float(np.nextafter(0.5, 0.0))  # as the tuner's transform gives the paper's 0.5 s
+    for t in (0.15, 0.25, 0.35):  # 3, 5 and 7 knot spacings: u exactly a whole number
+        want = (move(T + 1e-6, t) - move(T - 1e-6, t)) / 2e-6
+        np.testing.assert_allclose(jax.jacfwd(move)(T, t), want, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(jax.jacrev(move)(T, t), want, rtol=1e-7, atol=1e-7)
 
 
 def test_spline_reference_starts_and_ends_at_rest_and_is_monotone():
