@@ -51,15 +51,11 @@ def basis(u):
               ((4.0 - u * u * (6.0 + 3.0 * u)) / 6.0, -u * (2.0 + 1.5 * u), -2.0 - 3.0 * u),  # [-1, 0)
               ((4.0 - u * u * (6.0 - 3.0 * u)) / 6.0, -u * (2.0 - 1.5 * u), -2.0 + 3.0 * u),  # [0, 1)
               (r * r * r / 6.0, -r * r / 2.0, r))  # [1, 2)
-    zero = jnp.zeros_like(u)
-
-    def pick(i):
-        out = zero
-        for left, piece in zip((-2.0, -1.0, 0.0, 1.0), pieces):
-            out = jnp.where((u >= left) & (u < left + 1.0), piece[i], out)
-        return out
-
-    return pick(0), pick(1), pick(2)
+    within = [(u >= left) & (u < left + 1.0) for left in (-2.0, -1.0, 0.0, 1.0)]
+    out = [jnp.zeros_like(u)] * 3
+    for mask, piece in zip(within, pieces):
+        out = [jnp.where(mask, p, o) for p, o in zip(piece, out)]
+    return tuple(out)
 
 
 def spline(coefficients, lo, hi, x):
