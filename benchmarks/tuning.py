@@ -11,8 +11,9 @@ at the paper gains' peak) under the tuner's default surrogate (:data:`tuning.DEF
 the user's ``sat`` with ε/ᾱ floored by what dt resolves along the reference being tuned).  Every
 method gets the same loss and ``--budget`` rollouts:
 
-* gradient: Adam (lr ``--lr`` in the unconstrained space, global-norm clip 1) or L-BFGS with a
-  backtracking line search (``--optimizer``) on reverse-mode gradients (checkpointed); each
+* gradient: L-BFGS with a backtracking line search (:func:`tuning.lbfgs_optimizer`, the default) or Adam
+  (``--optimizer adam``: lr ``--lr`` in the unconstrained space, global-norm clip 1) on reverse-mode gradients
+  (checkpointed); each
   gradient counted as its measured cost in rollouts (wall time of value-and-gradient over that
   of a loss evaluation, × 16, measured in this run);
 * CMA-ES (``cma``, σ0 = 0.3, a population per batched call), scipy Nelder–Mead and Powell,
@@ -49,14 +50,14 @@ if os.environ.get("JAXMECH_CACHE"):  # a persistent compilation cache for repeat
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import jaxmech as jm  # noqa: E402
 from jaxmech import paper  # noqa: E402
-from tuning import DEFAULT_SURROGATE, Objective, compare, make_loss, training_plants, validate  # noqa: E402
+from tuning import (DEFAULT_SURROGATE, Objective, compare, default_optimizer, lbfgs_optimizer, make_loss,  # noqa: E402
+                    training_plants, validate)
 from tuning import params as gp  # noqa: E402
 from tuning.optimize import schedule_domain  # noqa: E402
 from tuning.surrogate import max_layer_rate  # noqa: E402
@@ -116,11 +117,9 @@ def run_all(name, args, out):
     f_batch = lambda Z: np.asarray(P["f_batch"](jnp.asarray(Z)))  # noqa: E731
     runs = {}
     if args.optimizer == "adam":
-        opt, glabel = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr)), GRADIENT
+        opt, glabel = default_optimizer(args.lr, clip=1.0), GRADIENT
     else:
-        search = optax.scale_by_backtracking_linesearch(max_backtracking_steps=12, decrease_factor=0.5,
-                                                        max_learning_rate=1.0, store_grad=False)
-        opt, glabel = optax.lbfgs(memory_size=10, linesearch=search), GRADIENT
+        opt, glabel = lbfgs_optimizer(), GRADIENT  # restarted where its line search fails
     evaluations = args.budget // B
     methods = [(glabel, lambda: compare.gradient(P["vg"], z0, args.budget, cost, opt, label=glabel, per_eval=B,
                                                  loss=P["f"])),
@@ -225,8 +224,9 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--validation", type=int, default=None, help="held-out plants (default 64; --quick 8)")
     p.add_argument("--t-final", type=float, default=1.5)
-    p.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam",
-                   help="the gradient method: Adam (--lr, clip 1) or L-BFGS with a backtracking line search on the loss")
+    p.add_argument("--optimizer", choices=["adam", "lbfgs"], default="lbfgs",
+                   help="the gradient method: L-BFGS with a backtracking line search on the loss (tuning.lbfgs_optimizer; "
+                        "the default) or Adam (--lr, clip 1)")
     p.add_argument("--lr", type=float, default=0.05)
     p.add_argument("--methods", default="gradient,cma,nm,powell,random", help="which methods to run")
     p.add_argument("--out", default=str(ROOT / "out" / "tuning-study"))

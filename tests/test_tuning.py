@@ -1,6 +1,7 @@
 """Gain tuning: exact gradients against finite differences, bounded parametrisation, resume, failures."""
 
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -153,6 +154,40 @@ def test_lbfgs_descends_and_counts_its_line_search(tmp_path):
                    resume=True, checkpoint_every=2, **KW)
     np.testing.assert_array_equal(res.z, resumed.z)  # the L-BFGS memory survives the checkpoint
     assert res.history == resumed.history
+
+
+def test_lbfgs_restarts_where_its_line_search_fails():
+    """Given a direction along which the loss rises (a gradient of the wrong sign), optax's backtracking search fails
+    and plain L-BFGS takes its last trial step anyway; ``lbfgs_optimizer`` takes none and forgets its curvature pairs,
+    so its next step is the first step of a fresh L-BFGS. Where the search succeeds the two are the same."""
+    loss = lambda z: jnp.sum((z - 1.0) ** 2) + jnp.sum(z ** 4)  # noqa: E731
+    plain = optax.lbfgs(memory_size=10, linesearch=optax.scale_by_backtracking_linesearch(  # the same search
+        max_backtracking_steps=12, decrease_factor=0.5, increase_factor=math.inf, max_learning_rate=1.0))
+    ours = lbfgs_optimizer()
+    z = jnp.array([0.3, -0.7, 2.0])
+    states = {k: initial_state(o, z) for k, o in (("plain", plain), ("ours", ours))}
+    opts = {"plain": plain, "ours": ours}
+    for _ in range(3):  # successful steps: the same iterates and curvature pairs
+        v, g = jax.value_and_grad(loss)(z)
+        steps = {}
+        for k, o in opts.items():
+            steps[k], states[k] = o.update(g, states[k], z, value=v, grad=g, value_fn=loss)
+        np.testing.assert_array_equal(steps["ours"], steps["plain"])
+        z = optax.apply_updates(z, steps["ours"])
+    assert int(optax.tree_utils.tree_get(states["ours"], "count")) == 3
+    v, g = jax.value_and_grad(loss)(z)
+    steps = {}
+    for k, o in opts.items():
+        steps[k], states[k] = o.update(-g, states[k], z, value=v, grad=-g, value_fn=loss)
+        assert float(optax.tree_utils.tree_get(states[k], "decrease_error")) > 0  # the search failed in both
+    assert float(jnp.max(jnp.abs(steps["plain"]))) > 0 and float(loss(z + steps["plain"])) > float(v)
+    np.testing.assert_array_equal(steps["ours"], jnp.zeros(3))
+    assert int(optax.tree_utils.tree_get(states["ours"], "count")) == 0
+    np.testing.assert_array_equal(optax.tree_utils.tree_get(states["ours"], "weights_memory"), jnp.zeros(10))
+    after, _ = ours.update(g, states["ours"], z, value=v, grad=g, value_fn=loss)
+    fresh, _ = plain.update(g, initial_state(plain, z), z, value=v, grad=g, value_fn=loss)
+    np.testing.assert_allclose(after, fresh, rtol=1e-15, atol=0)
+    assert float(loss(z + after)) < float(v)
 
 
 def test_line_search_update_compiles_once():

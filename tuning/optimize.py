@@ -529,16 +529,47 @@ def default_optimizer(learning_rate: float = 0.1, clip: float = 1.0) -> optax.Gr
 
 
 def lbfgs_optimizer(memory_size: int = 10, max_backtracking_steps: int = 12) -> optax.GradientTransformationExtraArgs:
-    """``optax.lbfgs`` with a backtracking (Armijo) line search that evaluates only the loss.
+    """``optax.lbfgs`` with a backtracking (Armijo) line search that evaluates only the loss, restarted where it fails.
 
     optax's default zoom line search evaluates the gradient at every trial step by reverse
     mode; backtracking needs only loss values, one batch of rollouts each (halving the step
     from 1), so a step costs one forward-mode gradient plus the trials, all counted in
-    ``history[i]["rollouts"]``.
+    ``history[i]["rollouts"]``.  Every search starts from the unit step, the length a quasi-Newton step is scaled
+    to (optax's default starts from 1.5× the step last taken, so that one short step shortens all that follow, and
+    after a failed search the next starts from 1.5× its smallest trial); where a search fails, :func:`restarting`.
     """
     search = optax.scale_by_backtracking_linesearch(max_backtracking_steps=max_backtracking_steps, decrease_factor=0.5,
-                                                    max_learning_rate=1.0, store_grad=False)
-    return optax.lbfgs(memory_size=memory_size, linesearch=search)
+                                                    increase_factor=math.inf, max_learning_rate=1.0, store_grad=False)
+    return restarting(optax.lbfgs(memory_size=memory_size, linesearch=search))
+
+
+def restarting(lbfgs: optax.GradientTransformationExtraArgs) -> optax.GradientTransformationExtraArgs:
+    """``lbfgs`` that, when its line search ends without sufficient decrease, takes no step and forgets its curvature
+    pairs, so that its next step searches along −g (as its first step did).
+
+    optax's backtracking line search, failing, returns its last, smallest trial step, and L-BFGS keeps its memory,
+    so from nearly the same iterate the same direction is tried again.  On the 33-value study's slider-crank loss
+    (``benchmarks/tuning.py --optimizer lbfgs``, 2026-12-24, before this and the unit first trial of
+    :func:`lbfgs_optimizer`) L-BFGS stalled after 6 steps (best 0.016532), its iterate at 0.016543 for the other
+    38 steps, 12 failed trials each, while at that iterate the loss fell along −g as the gradient predicted (to 4 % at a step of
+    length 0.03; the gradient equal to central differences; a one-off check).
+    """
+
+    def update(updates, state, params=None, **extra):
+        new_updates, new_state = lbfgs.update(updates, state, params, **extra)
+        failed = optax.tree_utils.tree_get(new_state, "decrease_error") > 0
+
+        def forget(s):
+            if isinstance(s, optax.ScaleByLBFGSState):  # count 0: no curvature pair, −g scaled by min(1, 1/|g|)
+                return s._replace(count=jnp.where(failed, 0, s.count),
+                                  weights_memory=jnp.where(failed, 0.0, s.weights_memory))
+            return s
+
+        new_state = jax.tree_util.tree_map(forget, new_state, is_leaf=lambda s: isinstance(s, optax.ScaleByLBFGSState))
+        new_updates = jax.tree_util.tree_map(lambda u: jnp.where(failed, jnp.zeros_like(u), u), new_updates)
+        return new_updates, new_state
+
+    return optax.GradientTransformationExtraArgs(lbfgs.init, update)
 
 
 def initial_state(optimizer: optax.GradientTransformation, z):

@@ -297,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
     tu.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam",
                     help="adam: Adam after gradient clipping (--lr, --clip); lbfgs: optax L-BFGS with a backtracking line "
-                         "search on the loss (its trials count as rollouts; ignores --lr and --clip) (default adam)")
+                         "search on the loss, from the unit step, restarted along -g where it fails (its trials count as "
+                         "rollouts; ignores --lr and --clip) (default adam)")
     tu.add_argument("--lr", type=float, default=0.05, help="Adam learning rate in the unconstrained space (default 0.05)")
     tu.add_argument("--clip", type=float, default=1.0, help="clip the gradient to this global norm before Adam (default 1)")
     tu.add_argument("--sample-clip", type=float, default=None, metavar="NORM",
