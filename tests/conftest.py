@@ -11,7 +11,7 @@ options set here before JAX starts (inherited by the CLI's and the distributed t
 ``JAXMECH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults, as the library compiles everything for a user but
 its fused forward batches (:func:`jaxmech.batch_compiler_options`): the suite passes both ways, and CI (``.ci/run``)
 runs its derivative tests that way too, since an optimising compiler is where a wrong derivative was once found
-(the README's performance section).  Each option is set only where this jaxlib knows it: XLA aborts on an unknown
+(`docs/performance.md`).  Each option is set only where this jaxlib knows it: XLA aborts on an unknown
 flag.
 """
 
