@@ -550,9 +550,9 @@ def restarting(lbfgs: optax.GradientTransformationExtraArgs) -> optax.GradientTr
     optax's backtracking line search, failing, returns its last, smallest trial step, and L-BFGS keeps its memory,
     so from nearly the same iterate the same direction is tried again.  On the 33-value study's slider-crank loss
     (``benchmarks/tuning.py --optimizer lbfgs``, 2026-12-24, before this and the unit first trial of
-    :func:`lbfgs_optimizer`) L-BFGS stalled after 6 steps (best 0.016532), its iterate at 0.016543 for the other
-    38 steps, 12 failed trials each, while at that iterate the loss fell along −g as the gradient predicted (to 4 % at a step of
-    length 0.03; the gradient equal to central differences; a one-off check).
+    :func:`lbfgs_optimizer`) L-BFGS stalled after 6 steps (best 0.016532), its iterate at 0.016543 for the other 38
+    steps, 12 failed trials each, while at its best point the loss fell along −g as the gradient predicted (to 4 %
+    at a step of length 0.03; the gradient equal to central differences; a one-off check).
     """
 
     def update(updates, state, params=None, **extra):
