@@ -226,11 +226,31 @@ def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
     assert all(c["step_check"]["converged"] for c in metrics["cases"].values())  # every claim's figures hold at dt/4
     assert "| at dt/4 |" in report
     assert "## Robustness (Monte Carlo)" in report
-    assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.1, 1.2 | 0.0001 |" in report
+    assert "## Tuned against paper gains" in report and "| toggle (tuned) | 5.5, 30, 0.1, 1.2 | step | 0.0001 |" in report
     assert all(r["source"].endswith("gains.json") and r["tuned"]["peak_torque"] > r["paper"]["peak_torque"]
                for r in metrics["tuned"].values())  # Λ = 5.5 > 5 raises τ(0) = LᵀLΛ|e0|
+    # so none improves on every criterion, and the report says which it does not
+    assert all(r["reference"] == {"kind": "setpoint"} and not r["improves"]["peak_torque"] for r in metrics["tuned"].values())
+    assert re.search(r"\| toggle \(tuned\) \|[^\n]*\| step \|[^\n]*\| no: [^|]*peak_torque", report)
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--tuned", str(tmp_path / "missing")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_reproduce_reads_a_tuned_move_and_judges_each_criterion(tmp_path):
+    from jaxmech.apps.reproduce import OVERSHOOT_TOLERANCE, _reference_file, improvements
+
+    path = tmp_path / "reference.json"  # as `jaxmech tune MECH --tune ...,move_time --out DIR` writes it
+    path.write_text(json.dumps({"kind": "quintic", "q_start": [4.712], "q_end": [5.76], "duration": 0.3,
+                                "lambda_d": [15.0]}))
+    ref = _reference_file(path)
+    assert ref.kind == "quintic" and float(ref.duration) == 0.3 and float(ref.q_end[0]) == 5.76
+    path.write_text(json.dumps({"kind": "setpoint"}))
+    with pytest.raises(ValueError, match="cannot read tuned reference .*reference.json"):
+        _reference_file(path)
+    paper = {"settling_time_2pct": 1.0, "overshoot": 0.0, "peak_torque": 5.0, "force_error_final": 0.1}
+    assert all(improvements(paper, {**paper, "settling_time_2pct": 0.5, "overshoot": OVERSHOOT_TOLERANCE / 2}).values())
+    worse = improvements(paper, {**paper, "overshoot": 2 * OVERSHOOT_TOLERANCE, "force_error_final": 0.2})
+    assert [k for k, ok in worse.items() if not ok] == ["settling_time_2pct", "overshoot", "force_error_final"]
 
 
 def test_tune_writes_gains_and_resumes(tmp_path):

@@ -89,6 +89,21 @@ def test_settling_terms_on_a_first_order_response_with_an_offset():
     assert float(terms["steady_state"]) == pytest.approx(offset**2, rel=1e-6)
 
 
+def test_peak_overshoot_is_the_largest_excursion_past_the_target_linear_in_it():
+    from types import SimpleNamespace
+
+    t = jnp.linspace(0.0, 1.0, 1001)
+    step, past = 2.0, 0.003  # a move 1 → 3 rad that passes its target by 0.3 % of the step at t = 0.5 s, briefly
+    q = 1.0 + step * jnp.minimum(t / 0.4, 1.0) + past * step * jnp.exp(-((t - 0.5) / 0.01) ** 2)
+    traj = SimpleNamespace(t=t, q=q[:, None], q_d=jnp.full((t.size, 1), 3.0), tau=jnp.zeros((t.size, 1)),
+                           lam=jnp.zeros((t.size, 1)), lam_d=jnp.zeros((t.size, 1)))
+    terms = Objective(weights={"peak_overshoot": 1.0}).terms(traj)
+    assert float(terms["peak_overshoot"]) == pytest.approx(past, rel=1e-12)
+    assert float(terms["overshoot"]) < past / 1e4  # the squared, time-integrated term all but ignores it
+    below = SimpleNamespace(**{**vars(traj), "q": jnp.minimum(q, 3.0)[:, None]})  # never past the target: 0
+    assert float(Objective(weights={"peak_overshoot": 1.0}).terms(below)["peak_overshoot"]) == 0.0
+
+
 def test_sample_clip_clips_each_plant_and_drops_non_finite_ones():
     from tuning.optimize import _clipped_value_and_grad
 

@@ -11,6 +11,9 @@ With ``e(t) = q(t) − q_d(t_end)``, the step ``Δ = q_d(t_end) − q(0)``, samp
   outside the set-point band (pair it with ``steady_state`` so that stopping early does not pay)
 * ``itse``      time-weighted squared error ``Σ_k h t_k (e_k/Δ)²`` [s²]
 * ``overshoot`` ``Σ_k h relu((q_k − q_d)·sgn Δ / |Δ|)² / t_end`` [-] (zero without overshoot)
+* ``peak_overshoot`` ``max_k relu((q_k − q_d)·sgn Δ) / |Δ|`` [-]: the overshoot :func:`jaxmech.metrics.overshoot`
+  reports, exactly (its gradient flows through the largest sample; linear where ``overshoot`` is quadratic, so a
+  weight of ``w`` prices 0.1 % of overshoot at ``w / 1000`` however briefly it lasts)
 * ``steady_state`` ``(e_end/Δ)²`` [-]
 * ``force_error`` RMS of ``λ − λ_d`` over the run, over ``max(|λ_d|, 1)`` [-]
 * ``effort``    ``Σ_k h τ_k²`` [N²·m²·s]
@@ -33,7 +36,7 @@ import jax.numpy as jnp
 
 from jaxmech.model import unknown_name
 
-TERMS = ("settling", "settling_final", "itse", "overshoot", "steady_state", "force_error", "effort", "chattering", "torque_limit")
+TERMS = ("settling", "settling_final", "itse", "overshoot", "peak_overshoot", "steady_state", "force_error", "effort", "chattering", "torque_limit")
 
 PRESETS = {
     # the paper's objective: settle fast, no overshoot, small force error, bounded torque
@@ -58,6 +61,7 @@ def _terms(traj, band, smooth, torque_limit):
         "itse": h * jnp.sum(t * jnp.sum(e**2, axis=-1) / absstep**2, axis=-1),
         "overshoot": h * jnp.sum(jnp.sum(jax.nn.relu(e * jnp.sign(step)[..., None, :] / absstep[..., None]) ** 2, axis=-1),
                                  axis=-1) / t[..., -1],
+        "peak_overshoot": jax.nn.relu(jnp.max(e * jnp.sign(step)[..., None, :], axis=(-2, -1))) / absstep[..., 0],
         "steady_state": jnp.sum(e[..., -1, :] ** 2, axis=-1) / absstep[..., 0] ** 2,
         "force_error": jnp.sqrt(jnp.mean(jnp.sum((traj.lam - traj.lam_d) ** 2, axis=-1), axis=-1))
         / jnp.maximum(jnp.max(jnp.abs(traj.lam_d), axis=(-1, -2)), 1.0),

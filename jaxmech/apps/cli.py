@@ -174,12 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--draws", type=int, default=32,
                    help="Monte-Carlo draws per mechanism for the robustness section (masses ±20 %%, friction 0-0.5); "
                         "0 skips it, 1000 is the full study (default 32)")
-    r.add_argument("--tune-steps", type=int, default=8,
-                   help="Adam steps per mechanism for the 'tuned against paper gains' section (nominal plant, paper "
-                        "objective; 0 skips it; default 8)")
+    r.add_argument("--tune-steps", type=int, default=16,
+                   help="L-BFGS steps per mechanism for the 'tuned against paper gains' section: Λ, K, ε and the "
+                        "duration of a minimum-jerk move to the target, nominal plant, paper objective with a peak "
+                        "overshoot term; 0 skips it (default 16)")
     r.add_argument("--tuned", default=None, metavar="DIR",
-                   help="take the tuned gains from DIR/MECH/gains.json (written by `jaxmech tune MECH --out DIR/MECH`) "
-                        "instead of tuning here")
+                   help="take the tuned gains from DIR/MECH/gains.json (and a shaped move from DIR/MECH/reference.json "
+                        "if there is one: both written by `jaxmech tune MECH --out DIR/MECH`) instead of tuning here")
 
     s = sub.add_parser("simulate", help="simulate one mechanism under the SMC and write .npz, .json and a PNG",
                        description="Simulate MECH under the force/motion SMC of the paper (Eq. 15) and write "

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tuning import Objective, tune
+from tuning import Objective, lbfgs_optimizer, tune
 
 from .. import convergence, metrics, paper
 from ..control import GAIN_NAMES, Gains
@@ -29,6 +29,7 @@ from ..io import ensure_writable_dir, write_json, write_text
 from ..mechanisms import PAPER_MECHANISMS, mechanism
 from ..montecarlo import STEP_CHECK_SAMPLES, monte_carlo
 from ..paper import CASES, LAMBDA_D, SAVE_DT, T_FINAL
+from ..reference import quintic, spline
 from ..simulate import quick_compiler_options, save_stride, simulate
 from ..terms import model_terms
 from .animate import animate
@@ -266,11 +267,13 @@ def _quick(short: bool) -> dict | None:
     return quick_compiler_options() if short else None
 
 
-def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None):
+def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, reference=None):
     """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller, at
-    ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) with :data:`jaxmech.paper.ROBUST_INTEGRATOR`."""
+    ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) with :data:`jaxmech.paper.ROBUST_INTEGRATOR`, following
+    ``reference`` (default the paper's set-point)."""
     mech = mechanism(name)
-    return monte_carlo(mech, gains, paper.reference(mech), paper.robustness_spread(mech), draws, seed=0,
+    reference = paper.reference(mech) if reference is None else reference
+    return monte_carlo(mech, gains, reference, paper.robustness_spread(mech), draws, seed=0,
                        t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT,
                        integrator=paper.ROBUST_INTEGRATOR[name], compiler_options=_quick(draws <= QUICK_DRAWS))
 
@@ -291,46 +294,96 @@ def _robustness(draws: int, progress) -> dict:
     return out
 
 
-TUNED_NAMES = ("Lambda", "K", "eps")
+TUNED_NAMES = ("Lambda", "K", "eps", "move_time")
+"""What the "tuned against paper gains" section tunes: three gains and the duration of a minimum-jerk move to the
+paper's target.  With the paper's step the sliding variable starts at ``Λ e(0)`` and the first torque is ``LᵀL Λ |e(0)|``:
+on the toggle settling (``ln 50 / Λ`` for a 2 % band) and peak torque are then both set by ``Λ`` alone, whatever ``K``,
+``ε`` and ``ᾱ`` are, so no gains settle faster without more torque.  A shaped move starts on the surface."""
+TUNE_STEPS = 16  # L-BFGS steps of each tuning run (the CLI's --tune-steps default)
 TUNE_T_FINAL = 1.5  # past every paper gain's settling time; the tuning runs use paper.ROBUST_DT and ROBUST_INTEGRATOR
+TUNE_OVERSHOOT_WEIGHT = 100.0
+"""Weight of ``peak_overshoot`` added to the paper objective: 0.1 % of overshoot costs as much as 0.1 s of settling
+(the paper preset's squared, time-integrated ``overshoot`` term prices a brief 0.1 % at about 1e-6)."""
+OVERSHOOT_TOLERANCE = 1e-3
+"""Overshoot [fraction of the step] below which a tuned row counts as not overshooting more than the paper gains' (a
+twentieth of the 2 % settling band; a shaped move is followed with a lag of order the boundary layer, and on the
+toggle every minimum-jerk move measured overshoots by 0.003-0.1 %)."""
+CRITERIA = ("settling_time_2pct", "overshoot", "peak_torque", "force_error_final")
+"""What a tuned row is compared on: it improves when it settles (2 % band) sooner and overshoots, peaks in |τ| and ends
+with a force error no more than the paper gains (overshoot: or below :data:`OVERSHOOT_TOLERANCE`)."""
+
+
+def tuning_objective(torque_limit: float) -> Objective:
+    """The objective of the section's tuning runs: the paper preset with ``peak_overshoot`` and ``torque_limit``."""
+    weights = {**Objective.preset("paper", torque_limit=torque_limit).weights, "peak_overshoot": TUNE_OVERSHOOT_WEIGHT}
+    return Objective(weights=weights, torque_limit=torque_limit)
+
+
+def improvements(paper_summary: dict, tuned_summary: dict) -> dict:
+    """``{criterion: bool}`` over :data:`CRITERIA`: whether the tuned row is at least as good as the paper gains'."""
+    better = {k: tuned_summary[k] <= paper_summary[k] for k in CRITERIA}
+    better["settling_time_2pct"] = tuned_summary["settling_time_2pct"] < paper_summary["settling_time_2pct"]
+    better["overshoot"] = better["overshoot"] or tuned_summary["overshoot"] < OVERSHOOT_TOLERANCE
+    return better
+
+
+def _reference_file(path: Path):
+    """The shaped reference ``jaxmech tune --out`` writes as ``reference.json`` next to ``gains.json``."""
+    try:
+        r = json.loads(path.read_text())
+        if r["kind"] == "quintic":
+            return quintic(r["q_start"], r["q_end"], r["duration"], r["lambda_d"])
+        if r["kind"] == "spline":
+            return spline(r["q_start"], r["q_end"], r["duration"], r["points"], r["lambda_d"])
+        raise ValueError(f"kind {r['kind']!r} is not a shaped move (quintic or spline)")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"cannot read tuned reference {path}: {exc}") from None
 
 
 def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
-    """Gains for the "tuned against paper gains" section: from ``tuned_dir`` or a short nominal tuning run."""
-    for candidate in ((Path(tuned_dir) / name / "gains.json", Path(tuned_dir) / f"tune-{name}" / "gains.json")
-                      if tuned_dir else ()):
+    """``(gains, reference, source)`` for the "tuned against paper gains" section: from ``tuned_dir`` or a short
+    nominal tuning run (:data:`TUNED_NAMES` with L-BFGS on :func:`tuning_objective`)."""
+    mech, gains, traj = runs[name]
+    for folder in ((Path(tuned_dir) / name, Path(tuned_dir) / f"tune-{name}") if tuned_dir else ()):
+        candidate = folder / "gains.json"
         if candidate.exists():
             try:
                 g = json.loads(candidate.read_text())
-                return Gains(**{k: float(g[k]) for k in GAIN_NAMES}), str(candidate)
+                tuned = Gains(**{k: float(g[k]) for k in GAIN_NAMES})
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"cannot read tuned gains {candidate}: {exc}") from None
-    mech, gains, traj = runs[name]
-    objective = Objective.preset("paper", torque_limit=float(metrics.peak_torque(traj)))
-    progress(f"tuning {name}: {tune_steps} Adam steps on the paper objective (nominal plant, {TUNE_T_FINAL:g} s at "
-             f"dt = {paper.ROBUST_DT[name]:g} s, {paper.ROBUST_INTEGRATOR[name]}) ...")
+            shaped = folder / "reference.json"
+            ref = _reference_file(shaped) if shaped.exists() else paper.reference(mech)
+            return tuned, ref, str(candidate)
+    objective = tuning_objective(float(metrics.peak_torque(traj)))
+    progress(f"tuning {name}: {tune_steps} L-BFGS steps on Λ, K, ε and a move time (paper objective with peak "
+             f"overshoot, nominal plant, {TUNE_T_FINAL:g} s at dt = {paper.ROBUST_DT[name]:g} s, "
+             f"{paper.ROBUST_INTEGRATOR[name]}) ...")
     res = tune(mech, objective, paper.reference(mech), names=TUNED_NAMES, init=gains, steps=tune_steps,
-               t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name], integrator=paper.ROBUST_INTEGRATOR[name],
-               compiler_options=_quick(tune_steps <= QUICK_TUNE_STEPS))
-    return res.gains, (f"best of {tune_steps} steps of `tuning.tune` (paper objective, torque limit = the paper gains' "
-                       f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
+               optimizer=lbfgs_optimizer(), t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name],
+               integrator=paper.ROBUST_INTEGRATOR[name], compiler_options=_quick(tune_steps <= QUICK_TUNE_STEPS))
+    return res.gains, res.reference, (f"best of {tune_steps} L-BFGS steps of `tuning.tune` (paper objective + "
+                                      f"{TUNE_OVERSHOOT_WEIGHT:g} × peak overshoot, torque limit = the paper gains' "
+                                      f"peak |τ|, {TUNE_T_FINAL:g} s horizon)")
 
 
 def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dict:
     """The "tuned against paper gains" row of one mechanism (its nominal case in ``runs`` and ``cases``)."""
     t0 = time.perf_counter()
     mech, paper_gains, paper_traj = runs[name]
-    gains, source = _tuned_gains(name, runs, tune_steps, tuned_dir, progress)
+    gains, ref, source = _tuned_gains(name, runs, tune_steps, tuned_dir, progress)
     case = next(c for c in CASES if c.key == name)
     # tuned gains may need a finer step than the paper's: the one at which their figures are converged
-    traj, check = convergence.converged_simulation(mech, gains, paper.reference(mech), t_final=T_FINAL, dt=case.dt,
+    traj, check = convergence.converged_simulation(mech, gains, ref, t_final=T_FINAL, dt=case.dt,
                                                    save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
                                                    integrator=case.integrator, compiler_options=_quick(True))
     row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
+           "reference": {"kind": ref.kind, **({"move_time": float(ref.duration)} if ref.kind != "setpoint" else {})},
            "paper_step_check": cases[name]["step_check"],
            "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
+    row["improves"] = improvements(row["paper"], row["tuned"])
     if draws:
-        res = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]))
+        res = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]), reference=ref)
         s = res.summary["metrics"]
         row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
                          "peak_torque": s["peak_torque"], "step_check": res.summary["step_check"]}
@@ -343,10 +396,16 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
         return ""
     lines = ["## Tuned against paper gains", "",
              "Each mechanism with the paper's gains and with tuned gains, nominal plant (and, with draws, the robustness "
-             "draws above). Settling: 2 % band around θ_d.", "",
-             "| mechanism | gains (Λ, K, ε, ᾱ) | dt [s] | settle 2 % [s] | overshoot [%] | peak |τ| [N·m] | final |λ−λ_d| [N] | "
-             "robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | at dt/4 (nominal; robust) | source |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "draws above). Settling: 2 % band around θ_d. Tuned here: Λ, K, ε and the duration of a minimum-jerk move "
+             "to the paper's target, which replaces the paper's step (with the step, the first torque grows with Λ and, "
+             "on the toggle, so does every later one: no gains settle sooner without more torque). A tuned row "
+             "improves when it settles sooner, overshoots no more (or under "
+             f"{100 * OVERSHOOT_TOLERANCE:g} % of the step), peaks in |τ| no higher and ends with no larger force error "
+             "than the paper gains.", "",
+             "| mechanism | gains (Λ, K, ε, ᾱ) | reference | dt [s] | settle 2 % [s] | overshoot [%] | peak |τ| [N·m] | "
+             "final |λ−λ_d| [N] | robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | at dt/4 (nominal; robust) | "
+             "improves | source |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def settle(x):
         return "never" if not np.isfinite(x) else f"{x:.3f}"
@@ -363,21 +422,27 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
             rb_text = ("—", "—") if rb is None else tuple("all failed" if v is None else format(v, spec)
                                                           for v, spec in zip(rb, (".3f", ".4g")))
             dt = nominal_check["dt"]
+            ref = row.get("reference", {}) if label == "tuned" else {}
+            ref_text = f"min-jerk {ref['move_time']:.3g} s" if "move_time" in ref else "step"
+            worse = [k for k, ok in row["improves"].items() if not ok] if label == "tuned" else None
+            verdict = "—" if worse is None else "yes" if not worse else "no: " + ", ".join(worse)
             lines.append(f"| {name} ({label}) | {g['Lambda']:.4g}, {g['K']:.4g}, {g['eps']:.4g}, {g['alpha_bar']:.4g} | "
-                         f"{dt:g} | {settle(m['settling_time_2pct'])} | {100 * m['overshoot']:.2f} | {m['peak_torque']:.4g} | "
-                         f"{m['force_error_final']:.3g} | {rb_text[0]} | {rb_text[1]} | {checks} | "
-                         f"{'paper' if label == 'paper' else row['source']} |")
-    lines += ["", "`jaxmech reproduce --tuned DIR` takes the gains from `DIR/<mechanism>/gains.json` (as `jaxmech tune "
-              "MECH --out DIR/MECH` writes them, e.g. robustly tuned ones) instead of tuning here.", ""]
+                         f"{ref_text} | {dt:g} | {settle(m['settling_time_2pct'])} | {100 * m['overshoot']:.2f} | "
+                         f"{m['peak_torque']:.4g} | {m['force_error_final']:.3g} | {rb_text[0]} | {rb_text[1]} | {checks} | "
+                         f"{verdict} | {'paper' if label == 'paper' else row['source']} |")
+    lines += ["", "`jaxmech reproduce --tuned DIR` takes the gains from `DIR/<mechanism>/gains.json` (and a shaped move "
+              "from `reference.json` beside it, as `jaxmech tune MECH --out DIR/MECH` writes them, e.g. robustly tuned "
+              "ones) instead of tuning here.", ""]
     return "\n".join(lines)
 
 
-def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = 8, tuned_dir=None) -> dict:
+def reproduce(out_dir, progress=print, draws: int = 32, tune_steps: int = TUNE_STEPS, tuned_dir=None) -> dict:
     """Run every case, write figures, ``metrics.json`` and ``report.md`` to ``out_dir``; return the metrics.
 
     ``draws`` plants per mechanism for the robustness section (0 skips it).  ``tune_steps``
-    Adam steps per mechanism for the "tuned against paper gains" section (0 skips it unless
-    ``tuned_dir`` holds gains), or gains read from ``tuned_dir/<mechanism>/gains.json``.
+    L-BFGS steps per mechanism for the "tuned against paper gains" section (0 skips it unless
+    ``tuned_dir`` holds gains; :func:`_tuned_gains`), or gains read from ``tuned_dir/<mechanism>/gains.json``
+    (with ``reference.json`` beside it, a shaped move).
     """
     if not (isinstance(draws, int) and draws >= 0):
         raise ValueError(f"draws={draws} must be a non-negative integer")
