@@ -19,7 +19,7 @@ from .loads import Loads
 from .mechanisms import mechanism
 from .model import Mechanism
 from .montecarlo import Spread
-from .reference import Reference, setpoint
+from .reference import Reference, quintic, setpoint
 from .simulate import Trajectory, save_stride, simulate
 
 GAINS = Gains()
@@ -79,8 +79,14 @@ FRICTION_RANGE = (0.0, 0.5)
 """Coulomb μ on every slider in the robustness study (uniform)."""
 
 
-def reference(mech: Mechanism) -> Reference:
-    """The set-point of the paper's simulation of ``mech``: its target angle and λ_d = 15 N."""
+def reference(mech: Mechanism, as_move: bool = False) -> Reference:
+    """The set-point of the paper's simulation of ``mech``: its target angle and λ_d = 15 N.
+
+    ``as_move``: the same ``q_d(t)`` written as a minimum-jerk move from the target to itself (kind ``"quintic"``:
+    ``q_d`` the target and ``q̇_d``, ``q̈_d`` zero, exactly), whose runs compile the same programs as those of a real
+    move (``jaxmech reproduce`` runs the paper's rows so, and its tuned moves reuse their programs)."""
+    if as_move:
+        return quintic(mech.geometry.q_target, mech.geometry.q_target, 1.0, LAMBDA_D)
     return setpoint(mech.geometry.q_target, LAMBDA_D)
 
 
@@ -114,14 +120,15 @@ class Case:
     def gains(self) -> Gains:
         return Gains(eps=self.eps)
 
-    def run(self, refine: int = 1, compiler_options: dict | None = None) -> tuple[Mechanism, Gains, Trajectory]:
+    def run(self, refine: int = 1, compiler_options: dict | None = None,
+            as_move: bool = False) -> tuple[Mechanism, Gains, Trajectory]:
         """The case at its step ``dt / refine`` (``refine > 1``: the check that its figures are converged), sampled
         every :data:`SAVE_DT`, with its :attr:`integrator` (the check at ``dt / refine`` uses the same one);
-        ``compiler_options`` as :func:`jaxmech.simulate`'s."""
+        ``compiler_options`` as :func:`jaxmech.simulate`'s; ``as_move`` as :func:`reference`'s."""
         mech = mechanism(self.mechanism)
         loads = Loads(coulomb=np.array([TOGGLE_FRICTION, 0.0])) if self.friction else None
         dt = self.dt / refine
-        traj = simulate(mech, self.gains, reference(mech), t_final=T_FINAL, dt=dt,
+        traj = simulate(mech, self.gains, reference(mech, as_move), t_final=T_FINAL, dt=dt,
                         save_every=save_stride(T_FINAL, dt, SAVE_DT), loads=loads, integrator=self.integrator,
                         traced_stride=True, compiler_options=compiler_options)  # the refined run shares the compilation
         return mech, self.gains, traj

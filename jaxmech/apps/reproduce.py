@@ -267,12 +267,23 @@ def _quick(short: bool) -> dict | None:
     return quick_compiler_options() if short else None
 
 
+def _paper_step(mech):
+    """The paper's set-point as a move from the target to itself (:func:`jaxmech.paper.reference`, ``as_move``): every
+    paper row runs so, and the tuned rows' minimum-jerk moves then reuse the programs compiled for them."""
+    return paper.reference(mech, as_move=True)
+
+
+def _is_step(ref) -> bool:
+    """Whether ``ref`` holds ``q_d`` at one value (a set-point, or a move from the target to itself)."""
+    return ref.kind == "setpoint" or (ref.kind == "quintic" and bool(np.all(np.asarray(ref.q_start) == np.asarray(ref.q_end))))
+
+
 def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, reference=None):
     """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller, at
     ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) with :data:`jaxmech.paper.ROBUST_INTEGRATOR`, following
-    ``reference`` (default the paper's set-point)."""
+    ``reference`` (default the paper's set-point, as a move: :func:`_paper_step`)."""
     mech = mechanism(name)
-    reference = paper.reference(mech) if reference is None else reference
+    reference = _paper_step(mech) if reference is None else reference
     return monte_carlo(mech, gains, reference, paper.robustness_spread(mech), draws, seed=0,
                        t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT,
                        integrator=paper.ROBUST_INTEGRATOR[name], compiler_options=_quick(draws <= QUICK_DRAWS))
@@ -353,7 +364,7 @@ def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"cannot read tuned gains {candidate}: {exc}") from None
             shaped = folder / "reference.json"
-            ref = _reference_file(shaped) if shaped.exists() else paper.reference(mech)
+            ref = _reference_file(shaped) if shaped.exists() else _paper_step(mech)
             return tuned, ref, str(candidate)
     objective = tuning_objective(float(metrics.peak_torque(traj)))
     progress(f"tuning {name}: {tune_steps} L-BFGS steps on Λ, K, ε and a move time (paper objective with peak "
@@ -378,7 +389,7 @@ def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dic
                                                    save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
                                                    integrator=case.integrator, compiler_options=_quick(True))
     row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
-           "reference": {"kind": ref.kind, **({"move_time": float(ref.duration)} if ref.kind != "setpoint" else {})},
+           "reference": {"kind": "setpoint"} if _is_step(ref) else {"kind": ref.kind, "move_time": float(ref.duration)},
            "paper_step_check": cases[name]["step_check"],
            "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
     row["improves"] = improvements(row["paper"], row["tuned"])
@@ -490,9 +501,9 @@ def _case(i, case, progress):
     """``(run, metrics)`` of case ``i`` of :data:`jaxmech.paper.CASES`, its figures checked at a quarter of the step."""
     t0 = time.perf_counter()
     progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s ({case.integrator}), {T_FINAL:g} s ...")
-    mech, gains, traj = case.run(compiler_options=_quick(True))
+    mech, gains, traj = case.run(compiler_options=_quick(True), as_move=True)  # _paper_step
     s = metrics.summary(traj)
-    fine = case.run(refine=convergence.REFINE, compiler_options=_quick(True))[2]  # every figure checked at dt/4
+    fine = case.run(refine=convergence.REFINE, compiler_options=_quick(True), as_move=True)[2]  # every figure at dt/4
     check = convergence.compare(s, metrics.summary(fine), case.dt, case.dt / convergence.REFINE,
                                 float(traj.t[1] - traj.t[0]), status=traj.status)
     s["step_check"] = check.as_dict()
