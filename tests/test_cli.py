@@ -253,6 +253,26 @@ def test_reproduce_reads_a_tuned_move_and_judges_each_criterion(tmp_path):
     assert [k for k, ok in worse.items() if not ok] == ["settling_time_2pct", "overshoot", "force_error_final"]
 
 
+def test_reproduce_refines_a_robustness_study_until_its_step_check_holds(monkeypatch):
+    from types import SimpleNamespace
+
+    from jaxmech.apps import reproduce as rep
+
+    steps = []
+
+    def fake_study(mech, gains, reference, spread, draws, *, dt, **kw):  # converged from 1/16 of the step on
+        steps.append(dt)
+        return SimpleNamespace(summary={"step_check": {"converged": dt < 1e-4}})
+
+    monkeypatch.setattr(rep, "monte_carlo", fake_study)
+    res, dt = rep._robust_study("toggle", rep.paper.GAINS, 2, dt=1e-3)
+    assert steps == pytest.approx([1e-3, 2.5e-4, 6.25e-5]) and dt == pytest.approx(6.25e-5)
+    assert res.summary["step_check"]["converged"]
+    steps.clear()
+    res, dt = rep._robust_study("toggle", rep.paper.GAINS, 2, dt=1e-2)  # never converged: the last try, saying so
+    assert steps == pytest.approx([1e-2, 2.5e-3, 6.25e-4]) and not res.summary["step_check"]["converged"]
+
+
 def test_tune_writes_gains_and_resumes(tmp_path):
     out = tmp_path / "tune"
     tuned = ["--tune", "Lambda,K,eps,move_time"]

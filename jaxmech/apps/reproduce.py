@@ -279,14 +279,21 @@ def _is_step(ref) -> bool:
 
 
 def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, reference=None):
-    """``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal controller, at
-    ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) with :data:`jaxmech.paper.ROBUST_INTEGRATOR`, following
-    ``reference`` (default the paper's set-point, as a move: :func:`_paper_step`)."""
+    """``(result, dt)``: ``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal
+    controller, with :data:`jaxmech.paper.ROBUST_INTEGRATOR`, following ``reference`` (default the paper's set-point,
+    as a move: :func:`_paper_step`), at ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) or, while the study's step
+    check says its figures are not converged there, at a quarter of it (at most twice, as
+    :func:`jaxmech.convergence.converged_simulation`); the last study run is returned, its check saying so."""
     mech = mechanism(name)
     reference = _paper_step(mech) if reference is None else reference
-    return monte_carlo(mech, gains, reference, paper.robustness_spread(mech), draws, seed=0,
-                       t_final=T_FINAL, dt=paper.ROBUST_DT[name] if dt is None else dt, save_dt=SAVE_DT,
-                       integrator=paper.ROBUST_INTEGRATOR[name], compiler_options=_quick(draws <= QUICK_DRAWS))
+    dt = paper.ROBUST_DT[name] if dt is None else dt
+    for level in range(3):
+        res = monte_carlo(mech, gains, reference, paper.robustness_spread(mech), draws, seed=0,
+                          t_final=T_FINAL, dt=dt, save_dt=SAVE_DT, integrator=paper.ROBUST_INTEGRATOR[name],
+                          compiler_options=_quick(draws <= QUICK_DRAWS))
+        if res.summary["step_check"]["converged"] or level == 2:
+            return res, dt
+        dt /= convergence.REFINE
 
 
 def _robustness(draws: int, progress) -> dict:
@@ -296,9 +303,9 @@ def _robustness(draws: int, progress) -> dict:
         progress(f"robustness: {draws} draws of {name} (masses ±20 %, μ ∈ [0, 0.5]), dt = {paper.ROBUST_DT[name]:g} s "
                  f"({paper.ROBUST_INTEGRATOR[name]}) ...")
         t0 = time.perf_counter()
-        res = _robust_study(name, paper.GAINS, draws)
+        res, dt = _robust_study(name, paper.GAINS, draws)
         s = res.summary["metrics"]
-        out[name] = {"draws": draws, "ok": res.summary["ok"], "failed": res.summary["failed"], "dt": paper.ROBUST_DT[name],
+        out[name] = {"draws": draws, "ok": res.summary["ok"], "failed": res.summary["failed"], "dt": dt,
                      "settling_time_2pct_final": s["settling_time_2pct_final"], "settling_time_5pct": s["settling_time_5pct"],
                      "overshoot": s["overshoot"], "peak_torque": s["peak_torque"], "force_error_final": s["force_error_final"],
                      "step_check": res.summary["step_check"], "seconds": time.perf_counter() - t0}
@@ -394,9 +401,9 @@ def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dic
            "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
     row["improves"] = improvements(row["paper"], row["tuned"])
     if draws:
-        res = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]), reference=ref)
+        res, dt = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]), reference=ref)
         s = res.summary["metrics"]
-        row["robust"] = {"failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
+        row["robust"] = {"dt": dt, "failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
                          "peak_torque": s["peak_torque"], "step_check": res.summary["step_check"]}
     row["seconds"] = time.perf_counter() - t0
     return row
@@ -414,7 +421,7 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
              f"{100 * OVERSHOOT_TOLERANCE:g} % of the step), peaks in |τ| no higher and ends with no larger force error "
              "than the paper gains.", "",
              "| mechanism | gains (Λ, K, ε, ᾱ) | reference | dt [s] | settle 2 % [s] | overshoot [%] | peak |τ| [N·m] | "
-             "final |λ−λ_d| [N] | robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | at dt/4 (nominal; robust) | "
+             "final |λ−λ_d| [N] | robust p95 settle (final) [s] | robust p95 peak |τ| [N·m] | at dt/4 (nominal; robust, at its dt) | "
              "improves | source |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -428,7 +435,8 @@ def _tuned_report(tuned: dict, robust: dict) -> str:
             rb_run = robust.get(name) if label == "paper" else row.get("robust")
             rb = None if rb_run is None else (rb_run["settling_time_2pct_final"]["p95"], rb_run["peak_torque"]["p95"])
             nominal_check = row["paper_step_check"] if label == "paper" else row["step_check"]
-            checks = _check_cell(nominal_check) + "; " + ("—" if rb_run is None else _check_cell(rb_run["step_check"]))
+            checks = _check_cell(nominal_check) + "; " + ("—" if rb_run is None else _check_cell(rb_run["step_check"])
+                                                          + f" at {rb_run['dt']:g} s")
             # p95 is None where every draw failed (e.g. each flagged unstable at this step): say so
             rb_text = ("—", "—") if rb is None else tuple("all failed" if v is None else format(v, spec)
                                                           for v, spec in zip(rb, (".3f", ".4g")))
