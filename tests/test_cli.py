@@ -63,6 +63,9 @@ def test_simulate_writes_npz_json_png(tmp_path):
          "mode='reverse' cannot differentiate integrator='exprb43_sat'"),
         (["tune", "slider_crank", "--tune", "Lamda"], "did you mean 'Lambda'?"),
         (["tune", "slider_crank", "--objective", "fastest"], "unknown objective 'fastest'"),
+        (["tune", "slider_crank", "--weight", "peak_overshot=100"], "did you mean 'peak_overshoot'?"),
+        (["tune", "slider_crank", "--weight", "itse=-1"], "--weight itse=-1: the weight must be finite and >= 0"),
+        (["tune", "slider_crank", "--weight", "itse"], "--weight itse: expected TERM=W"),
         (["tune", "slider_crank", "--robust", "--validation", "0"], "--validation=0 must be >= 1"),
         # several processes (docs/scaling.md): checked before jax.distributed starts, nothing written
         (["montecarlo", "slider_crank", "--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"],
@@ -275,8 +278,10 @@ def test_reproduce_refines_a_robustness_study_until_its_step_check_holds(monkeyp
 
 def test_tune_writes_gains_and_resumes(tmp_path):
     out = tmp_path / "tune"
-    tuned = ["--tune", "Lambda,K,eps,move_time"]
+    tuned = ["--tune", "Lambda,K,eps,move_time", "--weight", "peak_overshoot=100", "--weight", "force_error=0"]
     assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--compare", *tuned, "--out", str(out)]) == 0
+    objective = json.loads((out / "history.json").read_text())["objective"]  # the paper preset, one term added, one off
+    assert objective == {"settling": 1.0, "overshoot": 50.0, "torque_limit": 1.0, "peak_overshoot": 100.0}
     assert (out / "loss_vs_rollouts.png").exists()
     reference = json.loads((out / "reference.json").read_text())
     assert reference["kind"] == "quintic" and 0.05 <= reference["duration"] <= 2.0

@@ -288,6 +288,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mechanism(tu, names)
     tu.add_argument("--objective", default="paper", help="preset: paper (settle fast, no overshoot, small force error, "
                                                            "torque ≤ the paper gains' peak), fast, gentle (default paper)")
+    tu.add_argument("--weight", action="append", default=[], metavar="TERM=W",
+                    help="set one term's weight in the objective, over the preset's (repeatable; W = 0 drops the term): "
+                         "settling, settling_final, itse, overshoot, peak_overshoot (the largest overshoot, linear: at "
+                         "W = 100, 0.1 %% costs as much as 0.1 s of settling), steady_state, force_error, effort, "
+                         "chattering, torque_limit; e.g. --weight peak_overshoot=100")
     tu.add_argument("--tune", default=None,
                     help="values to tune, from Lambda,K,eps,alpha_bar,move_time (default Lambda,K,eps; with --robust also "
                          "alpha_bar, the switching amplitude that fights friction). move_time [s] turns the step to θ_d "
@@ -344,6 +349,30 @@ def build_parser() -> argparse.ArgumentParser:
 # ---------------------------------------------------------------------------------------
 # Checks shared by the commands (all before anything is written)
 # ---------------------------------------------------------------------------------------
+
+
+def _weights(items) -> dict:
+    """``{term: weight}`` of the ``--weight TERM=W`` options, each checked (a known term, a finite ``W >= 0``)."""
+    from tuning import TERMS
+
+    from ..model import unknown_name
+
+    out = {}
+    for item in items:
+        term, sep, value = item.partition("=")
+        term = term.strip()
+        if not sep:
+            raise ValueError(f"--weight {item}: expected TERM=W, e.g. peak_overshoot=100")
+        if term not in TERMS:
+            raise ValueError(f"--weight {item}: " + unknown_name("objective term", term, TERMS))
+        try:
+            w = float(value)
+        except ValueError:
+            raise ValueError(f"--weight {item}: {value!r} is not a number") from None
+        if not (math.isfinite(w) and w >= 0):
+            raise ValueError(f"--weight {item}: the weight must be finite and >= 0")
+        out[term] = w
+    return out
 
 
 def _positive(value, flag, strict=True):
@@ -729,6 +758,7 @@ def _cmd_tune(args) -> int:
     check_options(mech, names, None, args.steps, spread, args.batch, args.risk, args.cvar_alpha, args.mode,
                   args.sample_clip, args.integrator)
     check_preset(args.objective)
+    weights = _weights(args.weight)
     _positive(args.lr, "lr")
     _positive(args.clip, "clip")
     _at_least(args.validation, "validation", 1)
@@ -740,7 +770,8 @@ def _cmd_tune(args) -> int:
     before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every,
                                                 integrator=args.integrator)
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
-    objective = Objective.preset(args.objective, torque_limit=limit)
+    preset = Objective.preset(args.objective, torque_limit=limit)
+    objective = Objective(weights={k: w for k, w in {**preset.weights, **weights}.items() if w > 0}, torque_limit=limit)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
     out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
     import jax
