@@ -127,8 +127,11 @@ def check_assembly(mech: Mechanism, q) -> None:
     independent = mech.geometry.coordinates[mech.m:]
     if qa.shape != (mech.dof,):
         raise ValueError(f"{mech.name}: q={q} must have {mech.dof} entr{'y' if mech.dof == 1 else 'ies'} {independent}")
-    with jax.ensure_compile_time_eval():  # concrete inputs: a value also inside a caller's jit trace
+    try:  # one compiled call (the geometry's own numbers are concrete outside a trace)
         cannot = bool(_cannot_assemble(mech, qa))
+    except jax.errors.ConcretizationTypeError:  # inside a caller's jit trace, with traced parameters: a value anyway
+        with jax.ensure_compile_time_eval():
+            cannot = bool(_cannot_assemble(mech, qa))
     if cannot:
         at = ", ".join(f"{c}={float(v)}" for c, v in zip(independent, qa))
         raise ValueError(f"{mech.name}: cannot assemble at {at} rad with these lengths")
