@@ -281,16 +281,25 @@ def opcount(args, rows, goals):
 
 
 def stiff(args, rows, goals):
-    """The toggle and the quick-return (paper gains, 2 s) at dt = 1 ms with each integrator, against RK4 at 0.1 ms.
+    """The toggle and the quick-return (paper gains, 2 s) at dt = 1 ms with each integrator, against RK4 at the
+    reference step of ``benchmarks/stiff_integrators.py`` (``TABLE``: 10 µs for the toggle, 0.5 µs for the
+    quick-return, whose boundary layer RK4 resolves only below 2.06 µs; at 0.1 ms RK4 is beyond that limit and no
+    reference).
 
     Reports the largest |θ(t) − θ_ref(t)| over the 1 ms grid and the run's status (an unstable step
     is flagged, not timed as good); the error goal is met by the best integrator that runs ok.
     """
+    from stiff_integrators import TABLE
+
     t_final = 0.5 if args.quick else 2.0
     for name in ("toggle", "quick_return"):
         mech = jm.mechanism(name)
         ref = paper.reference(mech)
-        truth = jm.simulate(mech, paper.GAINS, ref, t_final=t_final, dt=1e-4, save_every=10, integrator="rk4")
+        ref_dt = TABLE[name][0]
+        truth = jm.simulate(mech, paper.GAINS, ref, t_final=t_final, dt=ref_dt, save_every=round(1e-3 / ref_dt),
+                            integrator="rk4")
+        if truth.status_message() != "ok":
+            raise RuntimeError(f"stiff: the RK4 reference of {name} at {ref_dt:g} s is not ok: {truth.status_message()}")
         best = np.inf
         for integrator in jm.integrators.INTEGRATORS:
             tr = jm.simulate(mech, paper.GAINS, ref, t_final=t_final, dt=1e-3, integrator=integrator)
@@ -299,9 +308,10 @@ def stiff(args, rows, goals):
             if status == "ok":
                 best = min(best, err)
             rows.append({"bench": "stiff", "mechanism": name, "integrator": integrator, "dt": 1e-3, "t_final": t_final,
-                         "max_abs_theta_err_vs_rk4_0.1ms": err, "status": status})
-            print(f"stiff {name:13s} {integrator:20s} dt=1 ms: |Δθ| {err:.2e} rad vs RK4 at 0.1 ms ({status})", flush=True)
-        goals.check(f"{name} at dt = 1 ms against RK4 at 0.1 ms (best integrator that runs ok)", best, 1e-6,
+                         "reference_dt": ref_dt, "max_abs_theta_err_vs_rk4_reference": err, "status": status})
+            print(f"stiff {name:13s} {integrator:20s} dt=1 ms: |Δθ| {err:.2e} rad vs RK4 at {ref_dt * 1e6:g} µs "
+                  f"({status})", flush=True)
+        goals.check(f"{name} at dt = 1 ms against RK4 at {ref_dt * 1e6:g} µs (best integrator that runs ok)", best, 1e-6,
                     at_most=True, unit=" rad")
 
 
@@ -522,7 +532,7 @@ def _describe(r) -> tuple[str, str, str]:
     if b == "opcount":
         return r["mechanism"], "", f"{r['total']} operations per right-hand side"
     if b == "stiff":
-        return f"{r['mechanism']} {r['integrator']} at 1 ms", "", f"{r['max_abs_theta_err_vs_rk4_0.1ms']:.1e} rad ({r['status']})"
+        return f"{r['mechanism']} {r['integrator']} at 1 ms", "", f"{r['max_abs_theta_err_vs_rk4_reference']:.1e} rad ({r['status']})"
     if b == "gradient":
         return f"{r['variant']}, B={r['batch']}, {r['steps']} steps", f"{r['median_s']:.3f} s", f"{r['relative_to_forward']:.2f}× forward"
     if b == "memory":
