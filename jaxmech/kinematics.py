@@ -129,7 +129,7 @@ def check_assembly(mech: Mechanism, q) -> None:
         raise ValueError(f"{mech.name}: q={q} must have {mech.dof} entr{'y' if mech.dof == 1 else 'ies'} {independent}")
     try:  # one compiled call (the geometry's own numbers are concrete outside a trace)
         cannot = bool(_cannot_assemble(mech, qa))
-    except jax.errors.ConcretizationTypeError:  # inside a caller's jit trace, with traced parameters: a value anyway
+    except jax.errors.ConcretizationTypeError:  # inside a caller's jit trace the call gives a tracer: evaluate it now
         with jax.ensure_compile_time_eval():
             cannot = bool(_cannot_assemble(mech, qa))
     if cannot:
