@@ -268,8 +268,10 @@ def test_reproduce_refines_a_robustness_study_until_its_step_check_holds(monkeyp
         return SimpleNamespace(summary={"step_check": {"converged": dt < 1e-4}})
 
     monkeypatch.setattr(rep, "monte_carlo", fake_study)
-    res, dt = rep._robust_study("toggle", rep.paper.GAINS, 2, dt=1e-3)
+    said = []
+    res, dt = rep._robust_study("toggle", rep.paper.GAINS, 2, dt=1e-3, progress=said.append)
     assert steps == pytest.approx([1e-3, 2.5e-4, 6.25e-5]) and dt == pytest.approx(6.25e-5)
+    assert len(said) == 2 and "not converged at dt = 0.001 s" in said[0] and said[1].endswith("again at 6.25e-05 s ...")
     assert res.summary["step_check"]["converged"]
     steps.clear()
     res, dt = rep._robust_study("toggle", rep.paper.GAINS, 2, dt=1e-2)  # never converged: the last try, saying so

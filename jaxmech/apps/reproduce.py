@@ -278,12 +278,13 @@ def _is_step(ref) -> bool:
     return ref.kind == "setpoint" or (ref.kind == "quintic" and bool(np.all(np.asarray(ref.q_start) == np.asarray(ref.q_end))))
 
 
-def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, reference=None):
+def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, reference=None, progress=None):
     """``(result, dt)``: ``draws`` plants of ``name`` (seed 0): masses ±20 %, friction μ ∈ [0, 0.5], the nominal
     controller, with :data:`jaxmech.paper.ROBUST_INTEGRATOR`, following ``reference`` (default the paper's set-point,
     as a move: :func:`_paper_step`), at ``dt`` (default :data:`jaxmech.paper.ROBUST_DT`) or, while the study's step
     check says its figures are not converged there, at a quarter of it (at most twice, as
-    :func:`jaxmech.convergence.converged_simulation`); the last study run is returned, its check saying so."""
+    :func:`jaxmech.convergence.converged_simulation`; ``progress`` is told); the last study run is returned, its check
+    saying so."""
     mech = mechanism(name)
     reference = _paper_step(mech) if reference is None else reference
     dt = paper.ROBUST_DT[name] if dt is None else dt
@@ -293,6 +294,10 @@ def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, 
                           compiler_options=_quick(draws <= QUICK_DRAWS))
         if res.summary["step_check"]["converged"] or level == 2:
             return res, dt
+        if progress is not None:
+            failing = ", ".join(res.summary["step_check"].get("failing") or ["runs not ok"])
+            progress(f"robustness: {draws} draws of {name} not converged at dt = {dt:g} s ({failing}); again at "
+                     f"{dt / convergence.REFINE:g} s ...")
         dt /= convergence.REFINE
 
 
@@ -303,7 +308,7 @@ def _robustness(draws: int, progress) -> dict:
         progress(f"robustness: {draws} draws of {name} (masses ±20 %, μ ∈ [0, 0.5]), dt = {paper.ROBUST_DT[name]:g} s "
                  f"({paper.ROBUST_INTEGRATOR[name]}) ...")
         t0 = time.perf_counter()
-        res, dt = _robust_study(name, paper.GAINS, draws)
+        res, dt = _robust_study(name, paper.GAINS, draws, progress=progress)
         s = res.summary["metrics"]
         out[name] = {"draws": draws, "ok": res.summary["ok"], "failed": res.summary["failed"], "dt": dt,
                      "settling_time_2pct_final": s["settling_time_2pct_final"], "settling_time_5pct": s["settling_time_5pct"],
@@ -401,7 +406,8 @@ def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dic
            "paper": metrics.summary(paper_traj), "tuned": metrics.summary(traj), "status": traj.status_message()}
     row["improves"] = improvements(row["paper"], row["tuned"])
     if draws:
-        res, dt = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]), reference=ref)
+        res, dt = _robust_study(name, gains, draws, dt=min(check.dt, paper.ROBUST_DT[name]), reference=ref,
+                                progress=progress)
         s = res.summary["metrics"]
         row["robust"] = {"dt": dt, "failed": res.summary["failed"], "settling_time_2pct_final": s["settling_time_2pct_final"],
                          "peak_torque": s["peak_torque"], "step_check": res.summary["step_check"]}
