@@ -276,6 +276,13 @@ def test_bad_objectives():
         Objective.preset("best")
     with pytest.raises(ValueError, match="needs torque_limit"):
         Objective.preset("paper")
+    paper = Objective.preset("paper", torque_limit=5.0)
+    assert paper.with_weights(peak_overshoot=100.0, force_error=0.0).weights == {
+        "settling": 1.0, "overshoot": 50.0, "torque_limit": 1.0, "peak_overshoot": 100.0}
+    with pytest.raises(ValueError, match="unknown objective term 'speed'"):
+        paper.with_weights(speed=1.0)
+    with pytest.raises(ValueError, match="weight settling=-1.0 must be non-negative"):
+        paper.with_weights(settling=-1.0)
 
 
 def test_gradient_free_baselines_count_rollouts_and_minimise():

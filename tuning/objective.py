@@ -29,7 +29,7 @@ term is the scalar one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -106,6 +106,11 @@ class Objective:
     def preset(cls, name: str, **kw) -> "Objective":
         check_preset(name)
         return cls(weights=dict(PRESETS[name]), **kw)
+
+    def with_weights(self, **weights: float) -> "Objective":
+        """This objective with ``weights`` set over its own (a weight of 0 drops its term), checked as a new one."""
+        merged = {k: w for k, w in {**self.weights, **weights}.items() if w != 0}
+        return replace(self, weights=merged)
 
     def terms(self, traj) -> dict:
         return _terms(traj, self.band, self.smooth, self.torque_limit)

@@ -770,8 +770,7 @@ def _cmd_tune(args) -> int:
     before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every,
                                                 integrator=args.integrator)
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
-    preset = Objective.preset(args.objective, torque_limit=limit)
-    objective = Objective(weights={k: w for k, w in {**preset.weights, **weights}.items() if w > 0}, torque_limit=limit)
+    objective = Objective.preset(args.objective, torque_limit=limit).with_weights(**weights)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
     out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
     import jax

@@ -330,7 +330,7 @@ TUNE_OVERSHOOT_WEIGHT = 100.0
 OVERSHOOT_TOLERANCE = 1e-3
 """Overshoot [fraction of the step] below which a tuned row counts as not overshooting more than the paper gains' (a
 twentieth of the 2 % settling band; a shaped move is followed with a lag of order the boundary layer, and on the
-toggle every minimum-jerk move measured overshoots by 0.003-0.1 %)."""
+toggle every minimum-jerk move measured overshoots by 0.003-0.10 %: docs/tuning.md)."""
 CRITERIA = ("settling_time_2pct", "overshoot", "peak_torque", "force_error_final")
 """What a tuned row is compared on: it improves when it settles (2 % band) sooner and overshoots, peaks in |τ| and ends
 with a force error no more than the paper gains (overshoot: or below :data:`OVERSHOOT_TOLERANCE`)."""
@@ -338,8 +338,7 @@ with a force error no more than the paper gains (overshoot: or below :data:`OVER
 
 def tuning_objective(torque_limit: float) -> Objective:
     """The objective of the section's tuning runs: the paper preset with ``peak_overshoot`` and ``torque_limit``."""
-    weights = {**Objective.preset("paper", torque_limit=torque_limit).weights, "peak_overshoot": TUNE_OVERSHOOT_WEIGHT}
-    return Objective(weights=weights, torque_limit=torque_limit)
+    return Objective.preset("paper", torque_limit=torque_limit).with_weights(peak_overshoot=TUNE_OVERSHOOT_WEIGHT)
 
 
 def improvements(paper_summary: dict, tuned_summary: dict) -> dict:
