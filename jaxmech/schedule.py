@@ -15,8 +15,9 @@ derivative is zero there.  Properties that the tuning relies on:
   coefficients give a constant gain (:func:`constant`);
 * ``g`` is twice continuously differentiable in ``x`` inside the domain and linear in the
   coefficients, so its exact gradient is smooth;
-* it is evaluated as a sum over *all* basis functions, elementwise (comparisons, selects,
-  products): no gather at a traced index, so :mod:`jaxmech._scalarize` unrolls and fuses it.
+* it is evaluated as the cubic of the interval ``x`` lies in, picked by comparisons with the
+  knots and selects (:func:`spline`): no gather at a traced index, so :mod:`jaxmech._scalarize`
+  unrolls and fuses it.
 
 A gain of :class:`jaxmech.Gains` may be a :class:`Schedule` over an independent coordinate
 ``q[coordinate]`` (see :func:`value_and_rate`); :func:`jaxmech.control.control` then evaluates
@@ -36,26 +37,14 @@ import numpy as np
 MIN_COEFFICIENTS = 4
 
 
-def basis(u):
-    """``(B(u), B'(u), B''(u))`` of the cardinal cubic B-spline (support ``|u| < 2``).
-
-    Each unit piece is its own cubic in ``u``, a knot ``u = i`` belonging to the piece on its right, so that
-    the derivatives of these three in ``u`` (and in whatever places the knots, such as a spline move's
-    duration) are the right-sided ones at a knot, alike for every basis function.  Written with ``|u|``,
-    ``max`` and ``sign`` instead, automatic differentiation took the derivative of ``|u|`` at 0 as +1, of a
-    ``max`` at a tie as 1/2 and of ``sign`` as 0: at a knot on the step grid the duration derivative of
-    ``q̇_d`` came out 13× too large (``tests/test_schedule.py``).
-    """
-    s, r = u + 2.0, 2.0 - u
-    pieces = ((s * s * s / 6.0, s * s / 2.0, s),  # [-2, -1)
-              ((4.0 - u * u * (6.0 + 3.0 * u)) / 6.0, -u * (2.0 + 1.5 * u), -2.0 - 3.0 * u),  # [-1, 0)
-              ((4.0 - u * u * (6.0 - 3.0 * u)) / 6.0, -u * (2.0 - 1.5 * u), -2.0 + 3.0 * u),  # [0, 1)
-              (r * r * r / 6.0, -r * r / 2.0, r))  # [1, 2)
-    within = [(u >= left) & (u < left + 1.0) for left in (-2.0, -1.0, 0.0, 1.0)]
-    out = [jnp.zeros_like(u)] * 3
-    for mask, piece in zip(within, pieces):
-        out = [jnp.where(mask, p, o) for p, o in zip(piece, out)]
-    return tuple(out)
+def _interval_cubics(c):
+    """``(a0, a1, a2, a3)``, each of shape ``(..., n − 3)``: on the unit interval ``[j, j + 1)`` of ``u`` the spline is
+    ``a0 + a1 t + a2 t² + a3 t³`` in ``t = u − j``, from the four coefficients ``c_j … c_{j+3}`` whose basis
+    functions are nonzero there (the uniform cubic B-spline's matrix form)."""
+    n = c.shape[-1]
+    p0, p1, p2, p3 = (c[..., k:n - 3 + k] for k in range(4))
+    return ((p0 + 4.0 * p1 + p2) / 6.0, (p2 - p0) / 2.0, (p0 - 2.0 * p1 + p2) / 2.0,
+            (p3 - p0 + 3.0 * (p1 - p2)) / 6.0)
 
 
 def spline(coefficients, lo, hi, x):
@@ -64,7 +53,18 @@ def spline(coefficients, lo, hi, x):
     ``lo < hi`` are Python numbers or arrays; ``x`` is a scalar.  The derivatives are zero
     outside the domain (the spline is held there).  They are exact everywhere; so is automatic
     differentiation of ``g`` and ``g'`` in ``x``, at a knot too, and of ``g''`` (whose slope jumps at a knot) it
-    gives the right-sided value there (:func:`basis`).
+    gives the right-sided value there.
+
+    Evaluated as the cubic of the interval ``x`` lies in, whose four polynomial coefficients are picked by ``n − 4``
+    comparisons of ``u = (x − lo)/h`` with the interior knots and selects (no gather at a traced index, so
+    :mod:`jaxmech._scalarize` unrolls and fuses it): a knot belongs to the interval on its right, so the derivatives
+    of all three outputs, in ``x`` and in whatever places the knots (a spline move's duration), are that interval's,
+    the right-sided ones.  Written with ``|u|``, ``max`` and ``sign`` instead, automatic differentiation took the
+    derivative of ``|u|`` at 0 as +1, of a ``max`` at a tie as 1/2 and of ``sign`` as 0: at a knot on the step grid
+    the duration derivative of ``q̇_d`` came out 13× too large (``tests/test_schedule.py``).  A sum over all ``n``
+    basis functions, each a select among its four pieces, gives the same values but took 4 comparisons and 3
+    ``and``s per basis function: in a checkpointed reverse pass each predicate became its own XLA:CPU kernel
+    (``docs/performance.md``).
     """
     c = jnp.asarray(coefficients)
     n = c.shape[-1]
@@ -74,12 +74,17 @@ def spline(coefficients, lo, hi, x):
     xc = jnp.clip(x, lo, hi)
     inside = jnp.asarray((x > lo) & (x < hi), c.dtype)
     u = (xc - lo) / h
-    value = first = second = 0.0
-    for k in range(n):  # every basis function, elementwise: nothing is gathered at a traced index
-        b, db, ddb = basis(u - (k - 1))
-        value = value + c[..., k] * b
-        first = first + c[..., k] * db
-        second = second + c[..., k] * ddb
+    cubics = _interval_cubics(c)
+    left = jnp.zeros_like(u)
+    a0, a1, a2, a3 = (a[..., 0] for a in cubics)
+    for j in range(1, n - 3):  # u = n − 3, the right end, stays in the last interval
+        right = u >= j
+        left = jnp.where(right, float(j), left)
+        a0, a1, a2, a3 = (jnp.where(right, a[..., j], b) for a, b in zip(cubics, (a0, a1, a2, a3)))
+    t = u - left
+    value = ((a3 * t + a2) * t + a1) * t + a0
+    first = (3.0 * a3 * t + 2.0 * a2) * t + a1
+    second = 6.0 * a3 * t + 2.0 * a2
     return value, first * inside / h, second * inside / (h * h)
 
 
