@@ -62,7 +62,7 @@ def spline(coefficients, lo, hi, x):
     the right-sided ones.  Written with ``|u|``, ``max`` and ``sign`` instead, automatic differentiation took the
     derivative of ``|u|`` at 0 as +1, of a ``max`` at a tie as 1/2 and of ``sign`` as 0: at a knot on the step grid
     the duration derivative of ``q̇_d`` came out 13× too large (``tests/test_schedule.py``).  A sum over all ``n``
-    basis functions, each a select among its four pieces, gives the same values but took 4 comparisons and 3
+    basis functions, each a select among its four pieces, gives the same values but took 8 comparisons and 4
     ``and``s per basis function: in a checkpointed reverse pass each predicate became its own XLA:CPU kernel
     (``docs/performance.md``).
     """
