@@ -98,10 +98,9 @@ def _sin_cos(x):
     cos = jnp.where(swap, s, c)
     sin = jnp.where(quadrant >= 2.0, -sin, sin)
     cos = jnp.where((quadrant == 1.0) | (quadrant == 2.0), -cos, cos)
-    # inf/nan in, nan out (as jnp.sin)
-    bad = ~jnp.isfinite(x)
-    nan = jnp.asarray(jnp.nan, x.dtype)
-    return jnp.where(bad, nan, sin), jnp.where(bad, nan, cos)
+    # inf/nan in, nan out (as jnp.sin) with no test of its own: the reduction's x − n·π/2 is inf − inf or NaN, so are
+    # the polynomials, and every comparison with the NaN quadrant is false, so each select keeps a NaN
+    return sin, cos
 
 
 @jax.custom_jvp
