@@ -489,6 +489,14 @@ def materialised(x):
     return _divided_by_one(x, _run_time_one(x))
 
 
+def materialised_tree(tree):
+    """:func:`materialised` of every leaf of ``tree`` (one dtype) at once: one kernel computes them all."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    flat = materialised(jnp.concatenate([jnp.ravel(x) for x in leaves]))
+    cuts = np.cumsum([x.size for x in leaves])[:-1]
+    return jax.tree_util.tree_unflatten(treedef, [part.reshape(x.shape) for part, x in zip(jnp.split(flat, cuts), leaves)])
+
+
 def _run_time_one(x):
     """``0·x + 1``: a 1 that XLA cannot fold (NaN where ``x`` is not finite)."""
     return lax.add(lax.mul(x, jnp.zeros((), x.dtype)), jnp.ones((), x.dtype))

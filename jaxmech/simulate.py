@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _precision, integrators, stability
-from ._scalarize import materialised, scalarize
+from ._scalarize import materialised, materialised_tree, scalarize
 from .closed_loop import ClosedLoop, acceleration, observe, switch_argument
 from .control import GAIN_NAMES, REGRESSORS, SWITCHING, Gains
 from .integrators import INTEGRATORS
@@ -143,7 +143,15 @@ def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, sa
         return lambda t_, q_, qd_: rhs(loop, t_, q_, qd_)
 
     f = rhs_of(system)
-    linearized = maybe_fused(stability.linearization)  # the implicit steps' Jacobian
+    fused_linearization = maybe_fused(stability.linearization)  # the implicit steps' Jacobian
+
+    def linearized(loop, t_, q_, qd_):
+        # fused, f and its Jacobian computed once, by one kernel: the step reads them in dozens of kernels, into each
+        # of which XLA:CPU would copy the whole program (the quick-return's exprb43_sat, 256 plants: compiled in 34
+        # instead of 49 s, run in 0.40 instead of 0.81 s; `jaxmech reproduce` 155 -> 122 s; docs/performance.md)
+        lin = fused_linearization(loop, t_, q_, qd_)
+        return materialised_tree(lin) if fuse else lin
+
     if integrator in integrators.IMPLICIT:  # they linearise f every step: from one fused program
         kink = {}
         if integrator in integrators.SPLIT_AT_LAYER and system.switching == "sat":  # σ/ε locates the layer's edges
