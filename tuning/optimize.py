@@ -185,22 +185,35 @@ def _and_value(f):
     return both
 
 
-def jacobian_by_directions(f):
-    """``z -> (∂f/∂z, aux)`` of ``f(z, *args) = (value, aux)``, as ``jax.jacfwd(f, has_aux=True)``, from one ``jvp``
-    per direction of ``z`` in a ``lax.map`` (so one ``jvp`` program is compiled, and run ``z.size`` times).
+DIRECTIONS_PER_BATCH = 8
+"""Directions :func:`jacobian_by_directions` pushes through together, as one batch of rollouts (its primal with them)."""
 
-    ``jacfwd`` pushes all directions through the rollout at once, as a batch of tangents beside the primal; fused,
-    XLA:CPU then runs every tangent operation on ``(n, B)`` arrays next to broadcast copies of the primal, and
-    the ``jvp``s one after another, each recomputing the primal, are faster (slider-crank, 3 gains, a batch of
-    256 fused 500-step rollouts: ``benchmarks/run.py --only gradient``)."""
+
+def jacobian_by_directions(f, per_batch: int = DIRECTIONS_PER_BATCH):
+    """``z -> (∂f/∂z, aux)`` of ``f(z, *args) = (value, aux)``, as ``jax.jacfwd(f, has_aux=True)``, from one ``jvp``
+    per direction of ``z``, ``per_batch`` directions at a time under one ``vmap`` with the primal batched beside them
+    (``lax.map`` over the batches; the directions padded with zeros to whole batches, so one program is compiled).
+
+    ``jacfwd`` pushes all directions through the rollout at once, as a batch of tangents beside one primal; fused,
+    XLA:CPU then runs every tangent operation on ``(n, B)`` arrays next to broadcast copies of the primal (slider-crank,
+    3 gains, 256 fused 500-step rollouts: twice the time, ``benchmarks/run.py --only gradient``).  Recomputing the
+    primal with each direction keeps every operation on one batch; batching the directions launches each kernel of
+    the loop once for all of them, which is what a small batch of plants is bounded by (the tuning study's loss,
+    slider-crank, 16 plants, 1.5 s at 1 ms, 2026-12-24, one at a time against 8 at a time: 4 gains 63–71 → 52–55 ms,
+    8 values 155–163 → 70–79 ms, 33 values 983–1,017 → 510–540 ms; 3 gains over 256 plants 392–413 → 361–383 ms)."""
 
     def jac(z, *args):
-        def along(e):
-            _, tangent, aux = jax.jvp(lambda z_: f(z_, *args), (z,), (e,), has_aux=True)
+        n = z.shape[0]
+        batches = -(-n // per_batch)
+        size = -(-n // batches)
+
+        def along(e):  # z + 0·e (exact): the primal batched with its direction
+            _, tangent, aux = jax.jvp(lambda z_: f(z_, *args), (z + 0 * e,), (e,), has_aux=True)
             return tangent, aux
 
-        tangents, aux = jax.lax.map(along, jnp.eye(z.shape[0], dtype=z.dtype))
-        return jnp.moveaxis(tangents, 0, -1), jax.tree_util.tree_map(lambda a: a[0], aux)
+        directions = jnp.eye(batches * size, n, dtype=z.dtype)  # the rows past n are zero
+        tangents, aux = jax.lax.map(along, directions, batch_size=size)
+        return jnp.moveaxis(tangents[:n], 0, -1), jax.tree_util.tree_map(lambda a: a[0], aux)
 
     return jac
 
