@@ -27,6 +27,23 @@ def _jacfwd_and_value(loss):
     return jax.jit(jacobian_by_directions(lambda z: (lambda v: (v, v))(loss(z))))
 
 
+@pytest.mark.parametrize("per_batch", [1, 2, 8])
+def test_jacobian_by_directions_is_jacfwd_in_any_batching(per_batch):
+    """Five directions one, two (three batches, the last padded with a zero row) or eight at a time: the Jacobian of
+    jax.jacfwd, the aux of the primal, for a function whose outputs mix every input (and an extra argument)."""
+    def f(z, a):
+        v = jnp.stack([jnp.sin(z[0] * z[1]) + a * z[2] ** 3, jnp.exp(z[3] - z[4]) * z[0], jnp.sum(z ** 2)])
+        return v, {"first": v[0], "a": a}
+
+    z = jnp.array([0.3, -1.2, 0.7, 2.0, -0.4])
+    jac, aux = jax.jit(jacobian_by_directions(f, per_batch))(z, 1.5)
+    want, want_aux = jax.jacfwd(f, has_aux=True)(z, 1.5)
+    assert jac.shape == (3, 5)
+    np.testing.assert_allclose(jac, want, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(aux["first"], want_aux["first"], rtol=1e-15)
+    assert float(aux["a"]) == 1.5
+
+
 def test_gradients_match_central_differences():
     spread = jm.Spread(relative={"m2": 0.2, "mB": 0.2}, friction=(0.0, 0.5))
     draws = jm.montecarlo.draw_samples(MECH, spread, 0, np.arange(3))
