@@ -200,8 +200,8 @@ def jacobian_by_directions(f, per_batch: int = DIRECTIONS_PER_BATCH):
     primal with each direction keeps every operation on one batch; batching the directions launches each kernel of
     the loop once for all of them, which is what a small batch of plants is bounded by (the tuning study's loss,
     slider-crank, 16 plants, 1.5 s at 1 ms, 2026-12-24, one at a time against 8 at a time: 4 gains 63–71 → 52–55 ms,
-    8 values 155–163 → 70–79 ms, 33 values 850–1,005 → 502–613 ms in two alternating pairs; 3 gains, the same loss over 256 plants,
-    392–413 → 361–383 ms).
+    8 values 155–163 → 70–79 ms, 33 values 850–1,005 → 502–613 ms in two alternating pairs; 3 gains, the same loss
+    over 256 plants, 392–413 → 361–383 ms).
     Memory: ``per_batch`` forward rollouts (trajectories and tangents) at once; ``per_batch=1`` runs them in turn."""
 
     def jac(z, *args):
