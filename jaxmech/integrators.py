@@ -134,6 +134,14 @@ def jacobian(f, t, q, v) -> Linearization:
     return Linearization(f0, D[:, 1:1 + k], D[:, 1 + k:], D[:, 0])
 
 
+def state_jacobians(f, t, q, v) -> tuple[jax.Array, jax.Array]:
+    """``(∂f/∂q, ∂f/∂q̇)`` of ``f(t, q, q̇)`` by forward-mode AD (``2k`` tangents), without ``f`` or ``∂f/∂t``:
+    what a step check reads (half the program of :func:`jacobian` to trace for the slider-crank)."""
+    k = q.shape[0]
+    D = jax.jacfwd(lambda x: f(t, x[:k], x[k:]))(jnp.concatenate([q, v]))  # (k, 2k)
+    return D[:, :k], D[:, k:]
+
+
 class RHS:
     """A right-hand side ``f(t, q, q̇)`` that carries its own ``linearize(t, q, q̇) -> Linearization``.
 

@@ -165,11 +165,11 @@ def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, sa
         f = integrators.RHS(f, lambda t_, q_, qd_: linearized(system, t_, q_, qd_), **kink)
     check_step = step_check and integrator not in integrators.IMPLICIT  # those are stable on every decaying mode
     no_check = stability.no_check(q0)
-    layer = maybe_fused(stability.layer_linearization)
+    layer = maybe_fused(stability.layer_jacobians)
 
     def check(t, q, qd):  # is the step stable for the closed loop's fastest mode here, the layer's included?
-        lin = jax.lax.stop_gradient(layer(system, t, q, qd))  # status only: no gradient
-        return stability.check(integrator, lin.Fq, lin.Fv, dt)
+        Fq, Fv = jax.lax.stop_gradient(layer(system, t, q, qd))  # status only: no gradient
+        return stability.check(integrator, Fq, Fv, dt)
 
     every = stability.CHECK_EVERY
     n_steps = (n_save - 1) * save_every if save_every is not None else None

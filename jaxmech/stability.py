@@ -170,16 +170,29 @@ def linearization(system: ClosedLoop, t, q, qd) -> integrators.Linearization:
     return integrators.jacobian(lambda t_, q_, qd_: acceleration(system, t_, q_, qd_), t, q, qd)
 
 
+def layer_system(system: ClosedLoop) -> ClosedLoop:
+    """``system`` with its switching function at its boundary-layer slope ``1/ε`` wherever the state is (``sat``,
+    ``tanh``, ``softsat``; any other as it is): the same values, the layer's derivatives."""
+    if system.switching in LAYER_SWITCHING:
+        return dataclasses.replace(system, switching=LAYER_SWITCHING[system.switching])
+    return system
+
+
 def layer_linearization(system: ClosedLoop, t, q, qd) -> integrators.Linearization:
-    """:func:`linearization` with the switching function at its boundary-layer slope ``1/ε`` (``sat``, ``tanh``)
+    """:func:`linearization` of :func:`layer_system`: the switching function at its boundary-layer slope ``1/ε``
     wherever the state is: the fast mode a step must resolve once the run enters the layer.
 
     A check on the plain linearisation misses the layer when the step is too long: an unresolved run
     never lands inside the layer (measured: the quick-return at 0.1 and 1 ms is saturated at every step
     and reported stable, 8.4e-4 rad off after 1 s), while the layer's mode is what it fails to resolve."""
-    if system.switching in LAYER_SWITCHING:
-        system = dataclasses.replace(system, switching=LAYER_SWITCHING[system.switching])
-    return linearization(system, t, q, qd)
+    return linearization(layer_system(system), t, q, qd)
+
+
+def layer_jacobians(system: ClosedLoop, t, q, qd) -> tuple[jax.Array, jax.Array]:
+    """``(Fq, Fv)`` of :func:`layer_linearization` alone (:func:`jaxmech.integrators.state_jacobians`): what the
+    rollout's step check judges a step on, without ``q̈`` and ``∂q̈/∂t``."""
+    system = layer_system(system)
+    return integrators.state_jacobians(lambda t_, q_, qd_: acceleration(system, t_, q_, qd_), t, q, qd)
 
 
 PATH_POINTS = 33
