@@ -136,7 +136,7 @@ def jacobian(f, t, q, v) -> Linearization:
 
 def state_jacobians(f, t, q, v) -> tuple[jax.Array, jax.Array]:
     """``(∂f/∂q, ∂f/∂q̇)`` of ``f(t, q, q̇)`` by forward-mode AD (``2k`` tangents), without ``f`` or ``∂f/∂t``:
-    what a step check reads (half the program of :func:`jacobian` to trace for the slider-crank)."""
+    what a step check reads (fewer tangents than :func:`jacobian` and no primal evaluation of its own to trace)."""
     k = q.shape[0]
     D = jax.jacfwd(lambda x: f(t, x[:k], x[k:]))(jnp.concatenate([q, v]))  # (k, 2k)
     return D[:, :k], D[:, k:]
