@@ -34,6 +34,17 @@ def test_simulate_writes_npz_json_png(tmp_path):
     assert not list(out.glob(".*tmp"))  # no temporary files left
 
 
+def test_simulate_whose_step_check_is_too_long_reports_it_unchecked(tmp_path, monkeypatch):
+    """The run at dt/4 beyond MAX_STEPS is not tried (as in converged_simulation and monte_carlo): the run itself is
+    written and its check says why it failed, instead of an error after the run."""
+    monkeypatch.setattr(sys.modules["jaxmech.simulate"], "MAX_STEPS", 1000)  # the run's 500 steps fit, 2,000 do not
+    out = tmp_path / "run"
+    assert main(["simulate", "slider_crank", "--t-final", "0.5", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok"
+    assert summary["step_check"]["failing"] == ["refined run beyond MAX_STEPS"] and not summary["step_check"]["converged"]
+
+
 @pytest.mark.parametrize(
     "args,needle",
     [
@@ -44,6 +55,8 @@ def test_simulate_writes_npz_json_png(tmp_path):
         (["simulate", "slider_crank", "--t-final", "0"], "--t-final=0.0 must be > 0"),
         (["simulate", "slider_crank", "--t-final", "-1"], "--t-final=-1.0 must be > 0"),
         (["simulate", "slider_crank", "--t-final", "nan"], "--t-final=nan must be > 0"),
+        # a start 5.4 turns from the target: the boundary layer's rate needs a step of 2e-8 s (1e8 steps)
+        (["simulate", "slider_crank", "--q0", "40"], "the suggested step dt = 2e-08 s, which keeps rk4 stable"),
         (["simulate", "crank"], "unknown mechanism 'crank': choose one of slider_crank"),
         (["simulate", "no_such_mechanism"], "unknown mechanism 'no_such_mechanism'"),
         (["simulate", "toggle", "--q0", "1.2", "--param", "r3=0.05"], "cannot assemble at theta1=1.2"),

@@ -426,14 +426,23 @@ def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None, **closed_
 
     No ``dt``: :func:`jaxmech.suggested_dt` for the closed loop (``closed_loop``: its gains, reference,
     loads, switching), which accounts for the boundary layer's rate."""
-    from ..simulate import check_horizon, save_stride, suggested_dt
+    from ..simulate import MAX_STEPS, check_horizon, save_stride, suggested_dt
 
     _positive(t_final, "t-final")
-    if dt is None:
+    suggested = dt is None
+    if suggested:
         dt = suggested_dt(mech, q_start, q_end, integrator, t_final=t_final, **closed_loop)
     _positive(dt, "dt")
     save_every = 1 if save_dt is None else save_stride(t_final, dt, _positive(save_dt, "save-dt"))
-    check_horizon(t_final, dt, save_every)
+    try:
+        check_horizon(t_final, dt, save_every)
+    except ValueError as e:
+        if not suggested:
+            raise
+        raise ValueError(f"the suggested step dt = {dt:g} s, which keeps {integrator} stable for the closed loop's fastest "
+                         f"mode along the move from {q_start} to {q_end} rad, needs {round(t_final / dt)} steps for "
+                         f"--t-final {t_final:g}: beyond the limit of {MAX_STEPS}; shorten --t-final, start nearer "
+                         f"the target, or widen the boundary layer (--eps)") from e
     return dt, save_every
 
 
@@ -568,13 +577,13 @@ def _cmd_simulate(args) -> int:
     import numpy as np
 
     from .. import metrics
-    from ..convergence import REFINE, compare
+    from ..convergence import REFINE, TOO_LONG, StepConvergence, compare
     from ..io import write_json, write_npz
     from ..kinematics import check_assembly
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
-    from ..simulate import check_gains, simulate
+    from ..simulate import MAX_STEPS, check_gains, simulate
     from .plotting import panel_figure
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
@@ -618,7 +627,9 @@ def _cmd_simulate(args) -> int:
                                 traced_stride=True)  # the step check's run at dt/4 shares the compilation
     traj = run(dt, save_every)
     check = None
-    if args.step_check:
+    if args.step_check and n_steps * REFINE > MAX_STEPS:  # as converged_simulation and monte_carlo: not tried
+        check = StepConvergence(dt, dt / REFINE, {}, {}, (TOO_LONG,))
+    elif args.step_check:
         fine = run(dt / REFINE, save_every * REFINE)
         check = compare(metrics.summary(traj), metrics.summary(fine), dt, dt / REFINE, save_every * dt, status=traj.status)
     fields = {k: getattr(traj, k) for k in ("t", "q", "qd", "Q", "q_d", "lam", "lam_d", "lam_c", "U", "tau", "s1",
