@@ -34,15 +34,17 @@ def test_simulate_writes_npz_json_png(tmp_path):
     assert not list(out.glob(".*tmp"))  # no temporary files left
 
 
-def test_simulate_whose_step_check_is_too_long_reports_it_unchecked(tmp_path, monkeypatch):
+def test_simulate_whose_step_check_is_too_long_reports_it_unchecked(tmp_path, monkeypatch, capsys):
     """The run at dt/4 beyond MAX_STEPS is not tried (as in converged_simulation and monte_carlo): the run itself is
-    written and its check says why it failed, instead of an error after the run."""
+    written and its check says why it failed, and what to do, instead of an error after the run."""
     monkeypatch.setattr(sys.modules["jaxmech.simulate"], "MAX_STEPS", 1000)  # the run's 500 steps fit, 2,000 do not
     out = tmp_path / "run"
     assert main(["simulate", "slider_crank", "--t-final", "0.5", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok"
     assert summary["step_check"]["failing"] == ["refined run beyond MAX_STEPS"] and not summary["step_check"]["converged"]
+    check_line = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("step check"))
+    assert "NOT converged" in check_line and "shorten --t-final, or take --integrator exprb43_sat" in check_line
 
 
 @pytest.mark.parametrize(

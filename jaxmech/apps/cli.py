@@ -655,12 +655,24 @@ def _cmd_simulate(args) -> int:
     print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
           f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
     if check is not None:
-        print(f"step check: {check.message()}")
+        print(f"step check: {check.message()}" + ("" if check.converged else f": {_rerun_hint(check.as_dict(), args.integrator)}"))
     print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'}, {out / 'response.png'}")
     if traj.status_message() != "ok":
         print(f"jaxmech: simulation stopped: {traj.status_message()} (results up to then are in {out})", file=sys.stderr)
         return 1
     return 0
+
+
+def _rerun_hint(check: dict, integrator: str) -> str:
+    """What to do about a failed step check (``check``: :meth:`StepConvergence.as_dict`)."""
+    from ..convergence import TOO_LONG
+    from ..integrators import SPLIT_AT_LAYER
+
+    if TOO_LONG not in check["failing"]:
+        return f"rerun with --dt {check['refined_dt']:g}"
+    return ("the run at dt/4 would exceed the step limit: shorten --t-final"
+            + ("" if integrator in SPLIT_AT_LAYER else f", or take --integrator {SPLIT_AT_LAYER[0]}, stable for the "
+               "boundary layer's fast mode at 1 ms"))
 
 
 def _range(text, what):
@@ -742,7 +754,7 @@ def _cmd_montecarlo(args) -> int:
         check = s["step_check"]
         print(f"step check ({len(check.get('samples', []))} samples at dt = {check['refined_dt']:g} s): "
               + ("converged, every figure within 2 %" if check["converged"] else
-                 "NOT converged (" + ", ".join(check["failing"]) + f"): rerun with --dt {check['refined_dt']:g}"))
+                 "NOT converged (" + ", ".join(check["failing"]) + "): " + _rerun_hint(check, args.integrator)))
     print(f"wrote {out / 'samples.npz'}, {out / 'summary.json'} and PNGs in {out}")
     return 0 if s["ok"] else 1
 
