@@ -655,7 +655,8 @@ def _cmd_simulate(args) -> int:
     print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
           f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
     if check is not None:
-        print(f"step check: {check.message()}" + ("" if check.converged else f": {_rerun_hint(check.as_dict(), args.integrator)}"))
+        print(f"step check: {check.message()}" + (f": {_rerun_hint(check.as_dict(), args.integrator)}"
+                                                   if TOO_LONG in check.failing else ""))
     print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'}, {out / 'response.png'}")
     if traj.status_message() != "ok":
         print(f"jaxmech: simulation stopped: {traj.status_message()} (results up to then are in {out})", file=sys.stderr)
