@@ -62,10 +62,11 @@ class Trajectory:
             singular or non-finite state replaces the status).
         t_status: time of the failure [s] (``inf`` when ok); for an unstable step, the time of the
             state whose linearisation failed the check (the step from it was not taken).
-        status_rate: for an unstable step, the fastest decaying closed-loop mode there [1/s]
+        status_rate: for an unstable step (also one a later singular or non-finite state replaced in
+            ``status``), the fastest decaying closed-loop mode there [1/s]
             (:func:`jaxmech.stability.fast_rate`); 0 otherwise.
-        safe_dt: for an unstable step, the largest step the integrator is stable with there [s]
-            (:func:`jaxmech.stability.safe_dt`); ``inf`` otherwise.
+        safe_dt: for an unstable step (as ``status_rate``), the largest step the integrator is stable with
+            there [s] (:func:`jaxmech.stability.safe_dt`); ``inf`` otherwise.
         sliders: slider names (static);  integrator: its name (static).
     """
 
@@ -104,8 +105,11 @@ class Trajectory:
         if code == Status.OK:
             return "ok"
         text = f"{code.label} at t = {float(np.asarray(self.t_status)):.6g} s"
+        rate = float(np.asarray(self.status_rate))
+        if code != Status.UNSTABLE_STEP and rate > 0:  # the cause may be the step or the mechanism (a dead point)
+            text += (f", after a step beyond {self.integrator}'s stability: the closed loop's fastest mode had rate "
+                     f"{rate:.3g} 1/s, stable only for dt <= {float(np.asarray(self.safe_dt)):.3g} s")
         if code == Status.UNSTABLE_STEP:
-            rate = float(np.asarray(self.status_rate))
             text += (f": the closed loop's fastest mode there (the boundary layer's included) has rate {rate:.3g} 1/s, "
                      f"stable only for dt <= {float(np.asarray(self.safe_dt)):.3g} s"
                      + (f" ({self.integrator}); a step that resolves it: dt = "
@@ -262,14 +266,13 @@ def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, sa
     obs = jax.vmap(observed, in_axes=(None, 0, 0, 0))(system, t_all, q_all, qd_all)
     out = dict(t=t_all, q=q_all, qd=qd_all, **obs._asdict())
     status, t_status, failed = final[3], final[4], final[5]
-    unstable = status == Status.UNSTABLE_STEP
-    rate = failed.rate
+    flagged = failed.unstable  # a step failed the check, whether or not a later failure replaced the status
     if check_step:  # the bisection only for a run that failed the check (a branch for one run; under vmap both run)
-        safe = jax.lax.cond(unstable, lambda f: stability.safe_dt(integrator, f.Fq, f.Fv, dt),
+        safe = jax.lax.cond(flagged, lambda f: stability.safe_dt(integrator, f.Fq, f.Fv, dt),
                             lambda f: jnp.full((), jnp.inf, dtype), failed)
     else:
         safe = jnp.full((), jnp.inf, dtype)
-    return out, status, t_status, jnp.where(unstable, rate, 0.0), jnp.where(unstable, safe, jnp.inf)
+    return out, status, t_status, jnp.where(flagged, failed.rate, 0.0), jnp.where(flagged, safe, jnp.inf)
 
 
 def option_items(compiler_options: dict | None) -> tuple:

@@ -215,6 +215,14 @@ def test_unstable_step_is_a_status_with_the_safe_step():
     # the step offered: within half the limit on that rate (2.785 / 2 / 2.92e3 = 4.8e-4 s), of the form {1, 2, 5}·10^k
     assert bad.status_message().endswith("a step that resolves it: dt = 0.0002 s")
     assert not np.asarray(bad.valid)[1:].any()  # every later sample is marked untrustworthy
+    # at 2 ms the run goes non-finite 4 steps after that check (before the next one): the final status, and the
+    # unstable step before it (10 steps: the same compiled program)
+    worse = jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.02, 2e-3)
+    assert int(worse.status) == jm.Status.NON_FINITE and float(worse.t_status) == pytest.approx(0.008)
+    assert float(worse.status_rate) == float(bad.status_rate)  # the same state's check
+    assert float(worse.safe_dt) == pytest.approx(float(bad.safe_dt), rel=1e-9)
+    assert worse.status_message() == ("non-finite at t = 0.008 s, after a step beyond rk4's stability: the closed "
+                                      "loop's fastest mode had rate 2.92e+03 1/s, stable only for dt <= 0.000953 s")
     good = jm.simulate(toggle, GAINS, jm.setpoint(5.76, 15.0), [4.712], [0.0], 0.01, 1e-4)
     assert good.status_message() == "ok" and float(good.safe_dt) == np.inf and float(good.status_rate) == 0.0
     with warnings.catch_warnings():
