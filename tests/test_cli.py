@@ -299,10 +299,15 @@ def test_reproduce_refines_a_robustness_study_until_its_step_check_holds(monkeyp
     assert steps == pytest.approx([1e-2, 2.5e-3, 6.25e-4]) and not res.summary["step_check"]["converged"]
 
 
-def test_tune_writes_gains_and_resumes(tmp_path):
+def test_tune_writes_gains_and_resumes(tmp_path, capsys):
     out = tmp_path / "tune"
     tuned = ["--tune", "Lambda,K,eps,move_time", "--weight", "peak_overshoot=100", "--weight", "force_error=0"]
     assert main(["tune", "slider_crank", "--steps", "3", "--t-final", "0.5", "--compare", *tuned, "--out", str(out)]) == 0
+    printed = capsys.readouterr()
+    history = json.loads((out / "history.json").read_text())["history"]
+    best = min(range(3), key=lambda i: history[i]["loss"])
+    assert f"tuned (best training loss, step {best + 1}/3)" in printed.out  # numbered as the progress lines are
+    assert re.search(rf"^step +{best + 1}/3  loss {history[best]['loss']:.6g} ", printed.err, re.M), printed.err
     objective = json.loads((out / "history.json").read_text())["objective"]  # the paper preset, one term added, one off
     assert objective == {"settling": 1.0, "overshoot": 50.0, "torque_limit": 1.0, "peak_overshoot": 100.0}
     assert (out / "loss_vs_rollouts.png").exists()
