@@ -159,6 +159,8 @@ class MonteCarloResult:
     theta: np.ndarray  # decimated θ(t) per sample, (n, ENVELOPE_POINTS): the first independent coordinate (θ1)
     tau: np.ndarray
     lam: np.ndarray  # (n, ENVELOPE_POINTS, m)
+    safe_dt: np.ndarray | None = None  # where a step failed the check (whatever the final status): the largest
+    # stable step there [s]; inf elsewhere
     summary: dict = field(default_factory=dict)
 
     @property
@@ -166,12 +168,15 @@ class MonteCarloResult:
         return self.status == 0
 
     def failures(self) -> list[dict]:
-        """One record per failed sample: index, reason, time and its parameters."""
+        """One record per failed sample: index, reason, time and its parameters; ``safe_dt`` where a step failed
+        the step check, also before a singular or non-finite state (:attr:`jaxmech.Trajectory.safe_dt`)."""
         out = []
         for k in np.flatnonzero(~self.ok):
             out.append({"index": int(self.index[k]), "reason": Status(int(self.status[k])).label,
                         "t": None if not np.isfinite(self.t_status[k]) else float(self.t_status[k]),
-                        "params": {n: float(v[k]) for n, v in self.params.items()}, "mu": float(self.mu[k])})
+                        "params": {n: float(v[k]) for n, v in self.params.items()}, "mu": float(self.mu[k]),
+                        **({"safe_dt": float(self.safe_dt[k])}
+                           if self.safe_dt is not None and np.isfinite(self.safe_dt[k]) else {})})
         return out
 
 
@@ -229,8 +234,10 @@ def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, sw
         assembles = jnp.asarray(geometry.assembles(q_start, plant.params), bool) & jnp.all(jnp.isfinite(traj.Q[0]))
         status = jnp.where(assembles, traj.status, Status.CANNOT_ASSEMBLE)
         t_status = jnp.where(assembles, traj.t_status, 0.0)
+        safe_dt = jnp.where(assembles, traj.safe_dt, jnp.inf)  # finite where a step failed the check
         env = slice(None, None, envelope_stride)
-        return (_metrics.compute(traj), status, t_status, traj.q[env, 0], traj.tau[env, 0], traj.lam[env], q_start)
+        return (_metrics.compute(traj), status, t_status, traj.q[env, 0], traj.tau[env, 0], traj.lam[env], q_start,
+                safe_dt)
 
     batched = jax.vmap(one, in_axes=(None,) * 6 + (0,) * 4)
     if mesh.devices.size > 1:
@@ -347,12 +354,14 @@ def monte_carlo(
             if n_dev > 1:
                 args = distributed.to_global(args, sharding)
             started = time.perf_counter()
-            mets, status, t_status, theta, tau, lam, q_start = distributed.to_host(run_chunk(*shared, *steps, *args))
+            mets, status, t_status, theta, tau, lam, q_start, safe_dt = distributed.to_host(
+                run_chunk(*shared, *steps, *args))
             seconds.append(time.perf_counter() - started)
             keep = slice(0, idx.size)
             piece = {"index": idx, "mu": np.asarray(draws["mu"])[keep], "q0": np.asarray(q_start)[keep],
                      "slider_force": np.asarray(draws["slider_force"])[keep], "rejected": np.asarray(draws["rejected"])[keep],
                      "status": np.asarray(status)[keep], "t_status": np.asarray(t_status)[keep],
+                     "safe_dt": np.asarray(safe_dt)[keep],
                      "theta": np.asarray(theta)[keep], "tau": np.asarray(tau)[keep], "lam": np.asarray(lam)[keep]}
             piece.update({f"param_{k}": np.asarray(v)[keep] for k, v in draws["params"].items()})
             piece.update({f"metric_{k}": np.asarray(v)[keep] for k, v in mets.items()})
@@ -368,7 +377,8 @@ def monte_carlo(
         index=merged["index"], params={k[6:]: v for k, v in merged.items() if k.startswith("param_")}, mu=merged["mu"],
         q0=merged["q0"], slider_force=merged["slider_force"],
         metrics={k[7:]: v for k, v in merged.items() if k.startswith("metric_")}, status=merged["status"],
-        t_status=merged["t_status"], rejected=merged["rejected"], t_envelope=t_all[::envelope_stride],
+        t_status=merged["t_status"], safe_dt=merged["safe_dt"], rejected=merged["rejected"],
+        t_envelope=t_all[::envelope_stride],
         theta=merged["theta"], tau=merged["tau"], lam=merged["lam"])
     result.summary = summarize(result)
     if step_check and n_steps * convergence.REFINE > MAX_STEPS:
@@ -485,7 +495,9 @@ def _load_finished(chunk_dir, done) -> dict:
 def _load_chunk(path: Path) -> dict:
     try:
         with np.load(path) as data:
-            return {k: data[k] for k in data.files}
+            piece = {k: data[k] for k in data.files}
     except (OSError, ValueError) as exc:
         raise ValueError(f"cannot resume: chunk file {str(path)!r} is unreadable ({exc}); delete it to recompute") from None
+    piece.setdefault("safe_dt", np.full(piece["index"].shape, np.inf))  # a chunk written before the field existed
+    return piece
 

@@ -31,12 +31,14 @@ def _same(a, b):
         np.testing.assert_array_equal(a.params[k], b.params[k])
     np.testing.assert_array_equal(a.mu, b.mu)
     np.testing.assert_array_equal(a.status, b.status)
+    np.testing.assert_array_equal(a.safe_dt, b.safe_dt)
     np.testing.assert_allclose(a.theta, b.theta, rtol=0, atol=1e-12)
 
 
 def test_same_samples_for_any_chunk_size():
     whole = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, **KW)
     pieces = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=5, **KW)
+    assert whole.ok.all() and np.all(whole.safe_dt == np.inf)  # no step failed the check
     _same(whole, pieces)
     assert whole.summary["ok"] == 12
     other = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=4, chunk_size=12, **KW)
@@ -97,6 +99,20 @@ def test_failures_are_isolated_and_reported():
     assert res.summary["metrics"]["peak_torque"]["count"] == int(res.ok.sum())
 
 
+def test_a_sample_diverging_after_an_unstable_step_keeps_that_steps_safe_dt(tmp_path, capsys):
+    """The toggle at 2 ms: flagged unstable at t = 0, non-finite 4 steps later (simulate's status message says both);
+    each failure record keeps the safe step of the check that failed, and the command says so."""
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "toggle", "--n", "2", "--spread", "mB=0.1", "--dt", "2e-3", "--t-final", "0.02",
+                 "--step-check", "0", "--out", str(out)]) == 1  # no sample ok
+    with np.load(out / "samples.npz") as samples:
+        assert list(samples["status"]) == [jm.Status.NON_FINITE] * 2
+        assert np.all((9e-4 < samples["safe_dt"]) & (samples["safe_dt"] < 1e-3))  # the nominal's 0.000953 s at t = 0
+    records = json.loads((out / "summary.json").read_text())["failures"]
+    assert [r["reason"] for r in records] == ["non-finite"] * 2 and all(9e-4 < r["safe_dt"] < 1e-3 for r in records)
+    assert "2 of the failed samples had a step beyond rk4's stability before they failed" in capsys.readouterr().out
+
+
 def test_resume_after_interruption(tmp_path):
     out = tmp_path / "study"  # chunks of 5 (the shape of the chunk-size test above), the last one partial
     full = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)
@@ -104,6 +120,9 @@ def test_resume_after_interruption(tmp_path):
     assert len(chunks) == 4
     chunks[-1].unlink()  # as if the run had been killed during the last chunk
     chunks[1].unlink()
+    with np.load(chunks[2]) as data:  # a chunk as the code before safe_dt wrote it: read as "no step failed the check"
+        old = {k: data[k] for k in data.files if k != "safe_dt"}
+    np.savez(chunks[2], **old)
     kept = chunks[0].stat().st_mtime_ns
     resumed = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)
     _same(full, resumed)

@@ -699,6 +699,7 @@ def _spreads(text):
 
 def _cmd_montecarlo(args) -> int:
     import jax
+    import numpy as np
 
     from ..io import write_json, write_npz
     from ..kinematics import check_assembly
@@ -706,6 +707,7 @@ def _cmd_montecarlo(args) -> int:
     from ..montecarlo import Spread, monte_carlo, validate_spread
     from ..reference import setpoint
     from ..simulate import check_gains
+    from ..status import Status
     from .plotting import montecarlo_figures
     from .progress import ProgressBar
 
@@ -740,7 +742,8 @@ def _cmd_montecarlo(args) -> int:
     if jax.process_index() != 0:  # process 0 writes every file
         return 0 if s["ok"] else 1
     write_npz(out / "samples.npz", index=result.index, mu=result.mu, q0=result.q0, slider_force=result.slider_force,
-              status=result.status, t_status=result.t_status, rejected=result.rejected, t_envelope=result.t_envelope,
+              status=result.status, t_status=result.t_status, safe_dt=result.safe_dt, rejected=result.rejected,
+              t_envelope=result.t_envelope,
               theta=result.theta, tau=result.tau, lam=result.lam,
               **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
     write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100], "dt": dt,
@@ -751,6 +754,10 @@ def _cmd_montecarlo(args) -> int:
     shown = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731  (None: no ok sample)
     print(f"{s['ok']} ok, {s['failed']} failed, {s['rejected_draws']} rejected draws; settling (2 %) p50 {shown(st['p50'])} s, "
           f"p95 {shown(st['p95'])} s; peak |τ| p95 {shown(pt['p95'])} N·m")
+    before = ~result.ok & (result.status != Status.UNSTABLE_STEP) & np.isfinite(result.safe_dt)
+    if before.any():  # singular or non-finite after a flagged step (the mechanism's dead point, or the step)
+        print(f"{int(before.sum())} of the failed samples had a step beyond {args.integrator}'s stability before they "
+              f"failed (the largest stable step there: {float(result.safe_dt[before].min()):.3g} s)")
     if "step_check" in s:
         check = s["step_check"]
         print(f"step check ({len(check.get('samples', []))} samples at dt = {check['refined_dt']:g} s): "
