@@ -655,8 +655,8 @@ def _cmd_simulate(args) -> int:
     print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
           f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
     if check is not None:
-        print(f"step check: {check.message()}" + (f": {_rerun_hint(check.as_dict(), args.integrator)}"
-                                                   if TOO_LONG in check.failing else ""))
+        print(f"step check: {check.message()}"  # advice only where the step limit, not the run, failed it
+              + (f": {_rerun_hint(check.failing, check.refined_dt, args.integrator)}" if TOO_LONG in check.failing else ""))
     print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'}, {out / 'response.png'}")
     if traj.status_message() != "ok":
         print(f"jaxmech: simulation stopped: {traj.status_message()} (results up to then are in {out})", file=sys.stderr)
@@ -664,13 +664,13 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _rerun_hint(check: dict, integrator: str) -> str:
-    """What to do about a failed step check (``check``: :meth:`StepConvergence.as_dict`)."""
+def _rerun_hint(failing, refined_dt: float, integrator: str) -> str:
+    """What to do about a step check that failed on ``failing`` (:attr:`StepConvergence.failing`)."""
     from ..convergence import TOO_LONG
     from ..integrators import SPLIT_AT_LAYER
 
-    if TOO_LONG not in check["failing"]:
-        return f"rerun with --dt {check['refined_dt']:g}"
+    if TOO_LONG not in failing:
+        return f"rerun with --dt {refined_dt:g}"
     return ("the run at dt/4 would exceed the step limit: shorten --t-final"
             + ("" if integrator in SPLIT_AT_LAYER else f", or take --integrator {SPLIT_AT_LAYER[0]}, stable for the "
                "boundary layer's fast mode at 1 ms"))
@@ -762,7 +762,7 @@ def _cmd_montecarlo(args) -> int:
         check = s["step_check"]
         print(f"step check ({len(check.get('samples', []))} samples at dt = {check['refined_dt']:g} s): "
               + ("converged, every figure within 2 %" if check["converged"] else
-                 "NOT converged (" + ", ".join(check["failing"]) + "): " + _rerun_hint(check, args.integrator)))
+                 "NOT converged (" + ", ".join(check["failing"]) + "): " + _rerun_hint(check["failing"], check["refined_dt"], args.integrator)))
     print(f"wrote {out / 'samples.npz'}, {out / 'summary.json'} and PNGs in {out}")
     return 0 if s["ok"] else 1
 
