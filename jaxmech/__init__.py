@@ -28,7 +28,7 @@ from .montecarlo import MonteCarloResult, Spread, monte_carlo
 from .reference import Reference, periodic, quintic, setpoint
 from .schedule import Schedule
 from .simulate import (MAX_STEPS, Trajectory, batch_compiler_options, merged_compiler_options, quick_compiler_options,
-                       save_stride, simulate, suggested_dt)
+                       save_stride, simulate, suggested_dt, suggested_integrator)
 from .status import Status
 from .terms import (
     christoffel,
@@ -53,5 +53,6 @@ __all__ = [
     "monte_carlo", "multipliers", "newton_dependent", "normal_forces", "observe", "paper", "periodic",
     "point_positions", "potential_energy", "quick_compiler_options", "quintic", "reduced_inertia", "reference", "save_stride",
     "schedule", "setpoint",
-    "simulate", "slider_positions", "sliding_surface", "suggested_dt", "terms", "velocity_map", "velocity_map_rate",
+    "simulate", "slider_positions", "sliding_surface", "suggested_dt", "suggested_integrator", "terms", "velocity_map",
+    "velocity_map_rate",
 ]

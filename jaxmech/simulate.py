@@ -420,6 +420,24 @@ def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "
     return stability.suggested_dt(stability.path_rate(system, q_start, q_end, t_final), integrator)
 
 
+STIFF_DT = 5e-5
+"""The RK4 step [s] below which ``exprb43_sat`` at 1 ms costs less (:func:`suggested_integrator`): one of its steps
+costs 10–20 RK4 steps (``docs/integrators.md``'s table, one run after compilation: the quick-return 18 µs a step
+against RK4's 1.8 µs, the toggle 30 against 1.6 µs)."""
+
+
+def suggested_integrator(plant: Mechanism, q_start=None, q_end=None, *, switching: str = "sat", **closed_loop) -> str:
+    """``"rk4"``, or ``"exprb43_sat"`` where the ``sat`` law's boundary layer is so stiff along the move that RK4's
+    :func:`suggested_dt` is below :data:`STIFF_DT` (the quick-return at the paper's gains: 5e-7 s, 4 M steps for 2 s,
+    against 2,000 steps of ``exprb43_sat`` at 1 ms).  The choice is about stability and cost; whether a run's figures
+    hold at its step is what :func:`jaxmech.converged_simulation` checks.  ``closed_loop`` are
+    :func:`suggested_dt`'s keyword arguments (``gains``, ``reference``, ``controller``, ``loads``, ``regressor``,
+    ``t_final``); other laws than ``sat`` get ``"rk4"`` (``exprb43_sat`` splits its steps at ``sat``'s edges only)."""
+    if switching != "sat":
+        return "rk4"
+    return "rk4" if suggested_dt(plant, q_start, q_end, "rk4", switching=switching, **closed_loop) >= STIFF_DT else "exprb43_sat"
+
+
 def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
     """Raise ``ValueError`` naming the first gain that is non-finite, negative or of the wrong shape.
 

@@ -28,6 +28,7 @@ def test_simulate_writes_npz_json_png(tmp_path):
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok" and summary["numerics"]["dt"] == 1e-3
+    assert summary["numerics"]["integrator"] == "rk4"  # --integrator auto: RK4's suggested 1 ms is stable
     data = np.load(out / "trajectory.npz")
     assert data["q"].shape == (101, 1) and data["tau"].shape == (101, 1)
     assert (out / "response.png").stat().st_size > 10_000
@@ -58,7 +59,8 @@ def test_simulate_whose_step_check_is_too_long_reports_it_unchecked(tmp_path, mo
         (["simulate", "slider_crank", "--t-final", "-1"], "--t-final=-1.0 must be > 0"),
         (["simulate", "slider_crank", "--t-final", "nan"], "--t-final=nan must be > 0"),
         # a start 5.4 turns from the target: the boundary layer's rate needs a step of 2e-8 s (1e8 steps)
-        (["simulate", "slider_crank", "--q0", "40"], "the suggested step dt = 2e-08 s, which keeps rk4 stable"),
+        (["simulate", "slider_crank", "--q0", "40", "--integrator", "rk4"],
+         "the suggested step dt = 2e-08 s, which keeps rk4 stable"),
         (["simulate", "crank"], "unknown mechanism 'crank': choose one of slider_crank"),
         (["simulate", "no_such_mechanism"], "unknown mechanism 'no_such_mechanism'"),
         (["simulate", "toggle", "--q0", "1.2", "--param", "r3=0.05"], "cannot assemble at theta1=1.2"),

@@ -83,3 +83,16 @@ def test_layer_slope_is_in_the_check():
     tr = jm.simulate(qr, GAINS, jm.setpoint(4.712, 15.0), [np.pi], [0.0], 0.5, 1e-3)
     assert int(tr.status) == jm.Status.UNSTABLE_STEP, tr.status_message()
     assert float(tr.status_rate) > 1e4
+
+
+def test_suggested_integrator_takes_the_split_exponential_step_where_rk4_would_need_microseconds():
+    """The quick-return's layer along its paper move needs RK4 below 2e-6 s (jaxmech.paper.DT): ``exprb43_sat`` at
+    1 ms instead (2,000 steps for 2 s against millions); the slider-crank's 1 ms stays on RK4, as does any law but
+    ``sat`` (whose edges ``exprb43_sat`` splits its steps at)."""
+    from jaxmech.simulate import STIFF_DT
+
+    qr, sc = jm.mechanism("quick_return"), jm.mechanism("slider_crank")
+    assert jm.suggested_dt(qr) < 2e-6 and jm.suggested_integrator(qr) == "exprb43_sat"
+    assert jm.suggested_integrator(qr, switching="tanh") == "rk4"
+    assert jm.suggested_dt(sc) == 1e-3 >= STIFF_DT and jm.suggested_integrator(sc) == "rk4"
+    assert jm.suggested_dt(qr, integrator="exprb43_sat") == 1e-3

@@ -188,6 +188,18 @@ def test_resume_is_bit_for_bit(tmp_path):
              **KW)
 
 
+def test_a_training_step_check_beyond_max_steps_is_not_tried_and_says_so(monkeypatch):
+    """As jaxmech.converged_simulation's: the losses at dt/4 would exceed MAX_STEPS, so the best iterate is returned
+    unchecked, marked so (it raised ValueError after the whole run, in `jaxmech tune quick_return` at rk4's 5e-7 s)."""
+    monkeypatch.setattr(jm, "MAX_STEPS", 1000)  # KW's 400 steps fit, their 1,600 at dt/4 do not
+    res = tune(MECH, Objective.preset("paper", torque_limit=5.3), REF, steps=2, **KW)
+    check = res.step_check
+    assert not check["converged"] and check["failing"] == [jm.convergence.TOO_LONG]
+    assert check["loss_at_refined_dt"] is None and check["refined_dt"] == KW["dt"] / 4
+    assert check["step"] == res.best_step == min(range(2), key=lambda k: res.history[k]["loss"])
+    assert check["loss_at_dt"] == res.history[res.best_step]["loss"]
+
+
 def test_tuning_improves_the_paper_objective():
     obj = Objective.preset("paper", torque_limit=5.3)
     res = tune(MECH, obj, REF, steps=20, t_final=1.5, dt=1e-3)  # the default optimiser

@@ -407,8 +407,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     if start < steps:  # the first step's program traced here, so that what runs beside the thread below is its
         widen = surrogate.widening(start)  # compilation (without the GIL), not its tracing
         value_and_grad.lower(z, None if widen == 1.0 else jnp.asarray(widen), draws)
-    # the loss at dt/4 that checks the result, traced and compiled on a thread (no collective runs there)
-    at_refined = in_background(lambda: _refined_loss(check_loss, dt, draws, replicated, z_like, jit))
+    # the loss at dt/4 that checks the result, traced and compiled on a thread (no collective runs there); not tried
+    # where that run would exceed MAX_STEPS (the check then fails, as jaxmech.converged_simulation's does)
+    checkable = round(t_final / dt) * convergence.REFINE <= jm.MAX_STEPS
+    at_refined = in_background(lambda: _refined_loss(check_loss, dt, draws, replicated, z_like, jit) if checkable else None)
     batch_size = n_plants * max(1, surrogate.samples if surrogate.smoothing > 0 else 1)
     # forward mode: n jvps, each a rollout and its tangent; reverse mode counted as 3 rollouts (its measured cost
     # is higher: benchmarks/run.py's gradient rows)
@@ -461,7 +463,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     except Exception:  # the run's own error, once the compilation beside it has ended (not in mid-compilation at exit)
         at_refined(raise_error=False)
         raise
-    best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated, at_refined(), jit)
+    if checkable:
+        best_step, best_z, step_check = _checked_best(history, z, check_loss, dt, draws, replicated, at_refined(), jit)
+    else:
+        best_step, best_z, step_check = _unchecked_best(history, z, dt)
     q0 = jnp.atleast_1d(jnp.asarray(mech.geometry.q0, float))
     best_ref = gainparams.to_reference(best_z, names, bounds, reference, q0, move_time)
     rho = surrogate.floor(mech, best_ref, dt, integrator)
@@ -519,6 +524,18 @@ def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated
         rejected.append(record)
     step, z = candidates[0][:2]
     return step, z, {**rejected[0], "converged": False, "rejected": rejected[1:]}
+
+
+def _unchecked_best(history, z_last, dt):
+    """``(step, z, step_check)`` where the loss at ``dt / 4`` is beyond :data:`jaxmech.MAX_STEPS` steps: the
+    lowest-loss iterate at the final ``ε`` whose runs ended ok (as :func:`_checked_best` ranks them), marked not
+    converged with ``failing = ["refined run beyond MAX_STEPS"]``; without history, the initial one."""
+    final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
+    best = min(final, key=lambda h: ("not_ok" in h, h["loss"]), default=None)
+    step, z, coarse = (None, z_last, None) if best is None else (best["step"], jnp.asarray(best["z"]), best["loss"])
+    return step, z, {"step": step, "dt": dt, "refined_dt": dt / convergence.REFINE, "loss_at_dt": coarse,
+                     "loss_at_refined_dt": None, "not_ok": 0 if best is None else best.get("not_ok", 0),
+                     "converged": False, "failing": [convergence.TOO_LONG], "rejected": []}
 
 
 def _place(draws):

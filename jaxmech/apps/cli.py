@@ -224,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     num.add_argument("--dt", type=float, default=None,
                      help="fixed step [s] (default: 1 ms, or less where the sliding mode is stiff: the largest of "
                           "1, 2, 5·10⁻ᵏ s within half the integrator's stability limit, e.g. 0.2 ms for the toggle)")
-    num.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4", help="fixed-step integrator (default rk4)")
+    num.add_argument("--integrator", choices=["auto", *INTEGRATORS], default="auto", help=INTEGRATOR_HELP)
     num.add_argument("--save-dt", type=float, default=paper.SAVE_DT,
                      help=f"output sample interval [s] (default {paper.SAVE_DT:g})")
     num.add_argument("--no-step-check", dest="step_check", action="store_false",
@@ -256,9 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"λ_d [N] (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     mc.add_argument("--t-final", type=float, default=paper.T_FINAL, help=f"horizon [s] (default {paper.T_FINAL:g})")
     mc.add_argument("--dt", type=float, default=None, help="fixed step [s] (default: as for simulate)")
-    mc.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4",
-                    help="fixed-step integrator (default rk4); exprb43_sat follows a stiff boundary layer at 1 ms (the "
-                         "quick-return's robustness runs, docs/integrators.md)")
+    mc.add_argument("--integrator", choices=["auto", *INTEGRATORS], default="auto",
+                    help=INTEGRATOR_HELP + " (chosen for the nominal plant)")
     mc.add_argument("--chunk", type=int, default=None, help="samples per chunk (default: from --memory-mb)")
     mc.add_argument("--memory-mb", type=float, default=256.0, help="memory budget per chunk [MiB] (default 256)")
     mc.add_argument("--step-check", type=int, default=16, metavar="N",
@@ -331,9 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"λ_d [N] of the set-point (default {paper.LAMBDA_D:g}); one per constraint as 'a,b'")
     tu.add_argument("--t-final", type=float, default=paper.T_FINAL, help=f"horizon [s] (default {paper.T_FINAL:g})")
     tu.add_argument("--dt", type=float, default=None, help="fixed step [s] (default: as for simulate)")
-    tu.add_argument("--integrator", choices=list(INTEGRATORS), default="rk4",
-                    help="fixed-step integrator of every run (default rk4); exprb43_sat follows a stiff boundary layer at "
-                         "1 ms, with forward-mode gradients (the quick-return: --integrator exprb43_sat --dt 1e-3)")
+    tu.add_argument("--integrator", choices=["auto", *INTEGRATORS], default="auto",
+                    help=INTEGRATOR_HELP + " for every run; exprb43_sat takes forward-mode gradients (--mode reverse: "
+                         "auto is rk4)")
     tu.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
     tu.add_argument("--compare", action="store_true",
                     help="also run random search and Nelder-Mead on the same loss with the same budget in rollouts, "
@@ -421,6 +420,23 @@ def _at_least(value, flag, low):
     return value
 
 
+INTEGRATOR_HELP = ("fixed-step integrator (default auto: rk4, or exprb43_sat at 1 ms where the sat law's boundary "
+                   "layer is so stiff that rk4 would need a step below 5e-05 s, as the quick-return's; the choice is "
+                   "printed; docs/integrators.md)")
+
+
+def _integrator(args, mech, q_start, q_end, **closed_loop) -> str:
+    """Resolve ``--integrator auto`` (:func:`jaxmech.suggested_integrator`) into ``args.integrator``; return the
+    note the progress line adds when auto chose other than rk4."""
+    from ..simulate import STIFF_DT, suggested_integrator
+
+    if args.integrator != "auto":
+        return ""
+    reverse = getattr(args, "mode", None) == "reverse"  # exprb43_sat takes forward-mode gradients only
+    args.integrator = "rk4" if reverse else suggested_integrator(mech, q_start, q_end, t_final=args.t_final, **closed_loop)
+    return "" if args.integrator == "rk4" else f"; auto: rk4 would need a step below {STIFF_DT:g} s"
+
+
 def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None, **closed_loop):
     """``(dt, save_every)`` after checking the horizon, the step and the sample interval.
 
@@ -442,7 +458,7 @@ def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None, **closed_
         raise ValueError(f"the suggested step dt = {dt:g} s, which keeps {integrator} stable for the closed loop's fastest "
                          f"mode along the move from {q_start} to {q_end} rad, needs {round(t_final / dt)} steps for "
                          f"--t-final {t_final:g}: beyond the limit of {MAX_STEPS}; shorten --t-final, start nearer "
-                         f"the target, or widen the boundary layer (--eps)") from e
+                         f"the target, widen the boundary layer (--eps), or take --integrator exprb43_sat (1 ms)") from e
     return dt, save_every
 
 
@@ -614,12 +630,15 @@ def _cmd_simulate(args) -> int:
                   smoothing=args.smoothing, friction=bool(args.friction or args.viscous)) if has_loads else None
     gains = _gains(args)
     check_gains(gains, mech, args.switching)
+    _positive(args.t_final, "t-final")
+    note = _integrator(args, mech, q0, target, gains=gains, reference=ref, loads=loads, switching=args.switching,
+                       regressor=args.regressor)
     dt, save_every = _step(mech, args.dt, q0, target, args.integrator, args.t_final, args.save_dt, gains=gains,
-                           reference=ref, loads=loads, switching=args.switching)
+                           reference=ref, loads=loads, switching=args.switching, regressor=args.regressor)
     out = _output(args.out or Path("out") / f"simulate-{mech.name}")
 
     n_steps = round(args.t_final / dt)
-    print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps) ...",
+    print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps{note}) ...",
           file=sys.stderr)
     run = lambda h, k: simulate(mech, gains, ref, np.atleast_1d(q0), np.atleast_1d(qd0), args.t_final, h,  # noqa: E731
                                 regressor=args.regressor,
@@ -727,12 +746,14 @@ def _cmd_montecarlo(args) -> int:
     _check_lambda_d(args.lambda_d, mech)
     gains = _gains(args)
     check_gains(gains, mech)
+    _positive(args.t_final, "t-final")
+    note = _integrator(args, mech, geo.q0, geo.q_target, gains=gains)
     dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, args.integrator, args.t_final, gains=gains)
     out = _shared_output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
     processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
     print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s){processes}, dt = {dt:g} s "
-          f"({args.integrator}) ...",
+          f"({args.integrator}{note}) ...",
           file=sys.stderr)
     result = monte_carlo(mech, gains, setpoint(geo.q_target, args.lambda_d), spread, args.n, args.seed,
                          t_final=args.t_final, dt=dt, integrator=args.integrator, chunk_size=args.chunk,
@@ -807,7 +828,7 @@ def _cmd_tune(args) -> int:
     from tuning.params import describe_at_bounds, from_gains
 
     from .. import metrics, paper
-    from ..convergence import converged_simulation
+    from ..convergence import TOO_LONG, converged_simulation
     from ..io import write_json
     from ..mechanisms import mechanism
     from ..reference import setpoint
@@ -823,7 +844,7 @@ def _cmd_tune(args) -> int:
     spread = paper.robustness_spread(mech) if args.robust else None
     given_bounds = _bounds(args.bound, names)
     bounds, _ = check_options(mech, names, given_bounds, args.steps, spread, args.batch, args.risk, args.cvar_alpha,
-                              args.mode, args.sample_clip, args.integrator)
+                              args.mode, args.sample_clip, "rk4" if args.integrator == "auto" else args.integrator)
     from_gains(paper.GAINS, names, bounds)  # the paper's gains, where tuning starts, inside the bounds
     check_preset(args.objective)
     weights = _weights(args.weight)
@@ -834,13 +855,18 @@ def _cmd_tune(args) -> int:
         _at_least(args.compare_budget, "compare-budget", 1)
     if args.torque_limit is not None:
         _positive(args.torque_limit, "torque-limit")
+    _positive(args.t_final, "t-final")
+    note = _integrator(args, mech, geo.q0, geo.q_target)  # at the paper's gains, where tuning starts
     dt, save_every = _step(mech, args.dt, geo.q0, geo.q_target, args.integrator, args.t_final, paper.SAVE_DT)
+    out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
+    plants = f"{args.batch} plants" if spread is not None else "the nominal plant"
+    print(f"tuning {', '.join(names)} of {mech.name} on {plants}, {args.t_final:g} s at dt = {dt:g} s "
+          f"({round(args.t_final / dt)} {args.integrator} steps{note}) ...", file=sys.stderr)
     before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every,
                                                 integrator=args.integrator)
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
     objective = Objective.preset(args.objective, torque_limit=limit).with_weights(**weights)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
-    out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
     import jax
 
     writer = jax.process_index() == 0  # with several processes, process 0 writes every file
@@ -902,6 +928,8 @@ def _cmd_tune(args) -> int:
     train = result.step_check
     print(f"training step check (best iterate's losses at dt = {train['dt']:g} s against {train['refined_dt']:g} s): "
           + ("converged" if train["converged"] else "NOT converged")
+          + (f" ({TOO_LONG}): " + _rerun_hint(train["failing"], train["refined_dt"], args.integrator)
+             if TOO_LONG in train.get("failing", ()) else "")
           + (f", {len(train['rejected'])} better iterate(s) rejected" if train["rejected"] else ""))
     print(f"settling (2 %): {b['settling_time_2pct']:.3f} → {a['settling_time_2pct']:.3f} s; overshoot "
           f"{100 * b['overshoot']:.2f} → {100 * a['overshoot']:.2f} %; peak |τ| {b['peak_torque']:.4g} → {a['peak_torque']:.4g} N·m"

@@ -7,6 +7,11 @@ import sys
 import time
 
 
+def _rate(per_s: float) -> str:
+    """A rate for a progress line: whole numbers from 100 up, three significant digits below (0.203, not 0)."""
+    return f"{per_s:.0f}" if per_s >= 100 else f"{per_s:.3g}"
+
+
 class ProgressBar:
     """``progress(done, total)`` callback drawing ``[####....] done/total things, rate/s, ETA`` on stderr."""
 
@@ -20,7 +25,7 @@ class ProgressBar:
         eta = (total - done) / rate if rate > 0 else math.inf
         eta_s = f"{eta:.0f} s" if math.isfinite(eta) else "?"
         self.stream.write(f"\r[{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} {self.unit}, "
-                          f"{rate:.0f} {self.unit}/s, ETA {eta_s}  ")
+                          f"{_rate(rate)} {self.unit}/s, ETA {eta_s}  ")
         if done >= total:
             self.stream.write("\n")
         self.stream.flush()
@@ -31,7 +36,7 @@ def print_tuning_step(record: dict, stream=None) -> None:
     dropped = record.get("dropped", 0)
     fell = record.get("fell_fraction")
     print(f"step {record['step'] + 1:4d}/{record['steps']}  loss {record['loss']:.6g}  |grad| {record['grad_norm']:.3g}  "
-          f"{record['rollouts_per_s']:.0f} rollouts/s  "
+          f"{_rate(record['rollouts_per_s'])} rollouts/s  "
           + (f"fell along -g {100 * fell:.0f} %  " if fell is not None else "")
           + (f"({dropped} plants' gradients non-finite, dropped)  " if dropped else "")
           + " ".join(_value(n, v) for n, v in record["gains"].items()), file=stream or sys.stderr, flush=True)
