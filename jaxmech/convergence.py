@@ -37,6 +37,7 @@ TIMES = ("settling_time_2pct", "settling_time_5pct", "settling_time_2pct_final",
 TOLERANCES = {
     "overshoot": 1e-4,  # [-] of the step
     "steady_state_error": 1e-4,  # [rad]
+    "tracking_error": 1e-4,  # [rad]
     "force_error_final": 1e-2,  # [N]
     "force_error_rms": 1e-2,  # [N]
     "peak_torque": 1e-3,  # [N·m]

@@ -19,6 +19,10 @@ and with one coordinate every definition is the scalar one).
   total variation of ``τ`` summed over the actuators (chattering) [N·m]; differentiable.
 * :func:`reaching_time`: the first sample time with ``max_i |s1_i| ≤ tol`` (the sliding surface
   reached) [s].
+* :func:`tracking_error`: ``max_{t,i} |q_i(t) − q_d,i(t)|`` over the second half of the run [rad]: how closely a
+  moving reference (``periodic``) is followed once the start's transient has passed, which settling and
+  overshoot (defined against the reference's final value) do not describe; differentiable.  Not in
+  :func:`compute` (the set-point studies' figures); ``jaxmech simulate --reference periodic`` reports it.
 """
 
 from __future__ import annotations
@@ -91,6 +95,13 @@ def reaching_time(traj, tol: float = 1e-2):
     n = inside.shape[-1]
     first = jnp.min(jnp.where(inside, jnp.arange(n), n), axis=-1)
     return jnp.where(first == n, jnp.inf, jnp.take_along_axis(traj.t, jnp.minimum(first, n - 1)[..., None], axis=-1)[..., 0])
+
+
+def tracking_error(traj, after: float = 0.5):
+    """``max_i |q_i(t) − q_d,i(t)|`` over the samples with ``t ≥ after·t_end`` [rad] (the second half of the run)."""
+    late = traj.t >= after * traj.t[..., -1:]
+    error = jnp.max(jnp.abs(traj.q - traj.q_d), axis=-1)
+    return jnp.max(jnp.where(late, error, 0.0), axis=-1)
 
 
 def compute(traj) -> dict:

@@ -35,6 +35,22 @@ def test_simulate_writes_npz_json_png(tmp_path):
     assert not list(out.glob(".*tmp"))  # no temporary files left
 
 
+def test_simulate_a_periodic_reference_reports_its_tracking_error(tmp_path, capsys):
+    """Settling and overshoot are measured against the reference's final value, which a periodic reference passes
+    through: the printed figure is the tracking error over the second half, in summary.json and the step check."""
+    out = tmp_path / "run"
+    assert main(["simulate", "slider_crank", "--reference", "periodic", "--t-final", "0.5", "--save-dt", "0.001",
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    data = np.load(out / "trajectory.npz")
+    late = data["t"] >= 0.25
+    want = np.max(np.abs(data["q"][late, 0] - data["q_d"][late, 0]))
+    assert summary["metrics"]["tracking_error"] == pytest.approx(want, rel=1e-12) and want > 0
+    assert "tracking_error" in summary["step_check"]["at_refined_dt"]
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("tracking error"))
+    assert f"max |θ − θ_d| {want:.3g} rad" in line and "settling" not in line
+
+
 def test_simulate_whose_step_check_is_too_long_reports_it_unchecked(tmp_path, monkeypatch, capsys):
     """The run at dt/4 beyond MAX_STEPS is not tried (as in converged_simulation and monte_carlo): the run itself is
     written and its check says why it failed, and what to do, instead of an error after the run."""

@@ -80,6 +80,7 @@ def test_metrics_for_a_vector_q_take_the_worst_coordinate():
     assert float(metrics.peak_torque(traj)) == 2.0
     assert float(metrics.torque_variation(traj)) == 3.0
     assert float(metrics.reaching_time(traj, 1e-2)) == pytest.approx(0.7)
+    assert float(metrics.tracking_error(traj)) == pytest.approx(0.05)  # coordinate 1 at t = 0.5, the second half's start
 
 
 # --- the closed loop against the independent model -------------------------------------------------------------

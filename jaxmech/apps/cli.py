@@ -644,13 +644,18 @@ def _cmd_simulate(args) -> int:
                                 regressor=args.regressor,
                                 switching=args.switching, integrator=args.integrator, save_every=k, loads=loads,
                                 traced_stride=True)  # the step check's run at dt/4 shares the compilation
+    tracking = args.reference == "periodic"  # settling and overshoot describe a set-point or a move's end
+
+    def figures(tr):
+        return {**metrics.summary(tr), **({"tracking_error": float(metrics.tracking_error(tr))} if tracking else {})}
+
     traj = run(dt, save_every)
     check = None
     if args.step_check and n_steps * REFINE > MAX_STEPS:  # as converged_simulation and monte_carlo: not tried
         check = StepConvergence(dt, dt / REFINE, {}, {}, (TOO_LONG,))
     elif args.step_check:
         fine = run(dt / REFINE, save_every * REFINE)
-        check = compare(metrics.summary(traj), metrics.summary(fine), dt, dt / REFINE, save_every * dt, status=traj.status)
+        check = compare(figures(traj), figures(fine), dt, dt / REFINE, save_every * dt, status=traj.status)
     fields = {k: getattr(traj, k) for k in ("t", "q", "qd", "Q", "q_d", "lam", "lam_d", "lam_c", "U", "tau", "s1",
                                              "f", "x", "friction", "normal")}
     summary = {
@@ -661,7 +666,7 @@ def _cmd_simulate(args) -> int:
                      "switching": args.switching, "regressor": args.regressor},
         "loads": {"slider_force": args.slider_force, "coulomb": args.friction, "viscous": args.viscous},
         "status": traj.status_message(), "t_status": float(traj.t_status),
-        "metrics": metrics.summary(traj), "sliders": list(geo.sliders),
+        "metrics": figures(traj), "sliders": list(geo.sliders),
         "step_check": None if check is None else check.as_dict(),
     }
     write_npz(out / "trajectory.npz", status=traj.status, t_status=traj.t_status, **fields)
@@ -671,8 +676,9 @@ def _cmd_simulate(args) -> int:
     panel_figure(out / "response.png", f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, "
                  f"ε = {gains.eps:g}", panels, [(mech.name, traj)], lines)
     m = summary["metrics"]
-    print(f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %, peak |τ| "
-          f"{m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
+    motion = (f"tracking error (second half of the run): max |θ − θ_d| {m['tracking_error']:.3g} rad" if tracking else
+              f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %")
+    print(f"{motion}, peak |τ| {m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
     if check is not None:
         print(f"step check: {check.message()}"  # advice only where the step limit, not the run, failed it
               + (f": {_rerun_hint(check.failing, check.refined_dt, args.integrator)}" if TOO_LONG in check.failing else ""))
