@@ -483,7 +483,7 @@ def end_to_end(args, rows, goals):
         print("end_to_end: skipped in --quick")
         return
     commands = {"reproduce": (["reproduce"], 60.0),
-                "montecarlo": (["montecarlo", "slider_crank", "--n", "10000"], 10.0),
+                "montecarlo": (["montecarlo", "slider_crank", "--n", "10000"], 10.0),  # the paper's variation by default
                 "tune": (["tune", "slider_crank", "--steps", "100"], None)}
     for label, (cmd, target) in commands.items():
         with tempfile.TemporaryDirectory() as tmp:

@@ -113,6 +113,32 @@ def test_a_sample_diverging_after_an_unstable_step_keeps_that_steps_safe_dt(tmp_
     assert "2 of the failed samples had a step beyond rk4's stability before they failed" in capsys.readouterr().out
 
 
+def test_cli_without_a_spread_studies_the_papers_variation(tmp_path, monkeypatch, capsys):
+    """`jaxmech montecarlo MECH` with nothing given to vary ran N copies of the nominal plant; it now draws the
+    paper's robustness study (every body mass ±20 %, μ ∈ [0, 0.5]), and the progress line says what varies."""
+    import jaxmech.montecarlo
+
+    class Drawn(Exception):
+        pass
+
+    spreads = []
+
+    def study(mech, gains, reference, spread, *args, **kwargs):  # the spread the command hands over, then stop
+        spreads.append(spread)
+        raise Drawn
+
+    monkeypatch.setattr(jaxmech.montecarlo, "monte_carlo", study)
+    for extra in ([], ["--spread", "m2=0.1"]):
+        with pytest.raises(Drawn):
+            main(["montecarlo", "slider_crank", "--n", "4", "--dt", "1e-3", "--out", str(tmp_path / "o"), *extra])
+    masses = jm.GEOMETRIES["slider_crank"].masses
+    assert spreads[0] == jm.Spread(relative={k: 0.2 for k in masses}, friction=(0.0, 0.5))
+    assert spreads[1] == jm.Spread(relative={"m2": 0.1})
+    err = capsys.readouterr().err.splitlines()
+    assert f"4 samples of slider_crank ({', '.join(masses)} ±20 %, μ ∈ [0, 0.5]) on" in err[0]
+    assert "4 samples of slider_crank (m2 ±10 %) on" in err[1]
+
+
 def test_resume_after_interruption(tmp_path):
     out = tmp_path / "study"  # chunks of 5 (the shape of the chunk-size test above), the last one partial
     full = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)

@@ -242,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mechanism(mc, names)
     mc.add_argument("--n", type=int, default=1000, help="number of samples (default 1000)")
     mc.add_argument("--spread", default="", metavar="NAME=R,...",
-                    help="relative spreads, e.g. m2=0.2,mB=0.2 for ±20 %% (uniform) or σ = 20 %% (normal)")
+                    help="relative spreads, e.g. m2=0.2,mB=0.2 for ±20 %% (uniform) or σ = 20 %% (normal); with none "
+                         "of --spread, --friction, --slider-force, --q0-spread: the paper's robustness study, every "
+                         "body mass ±20 %% and friction μ ∈ [0, 0.5] on the sliders (as reproduce and tune --robust)")
     mc.add_argument("--distribution", choices=["uniform", "normal"], default="uniform",
                     help="shape of the relative spreads (default uniform); normal draws that make a positive "
                          "parameter ≤ 0 are rejected and redrawn, and counted in summary.json")
@@ -722,10 +724,30 @@ def _spreads(text):
     return out
 
 
+def _spread_text(spread) -> str:
+    """What a study varies, in words: ``m2, mB ±20 % (uniform), μ ∈ [0, 0.5]``."""
+    parts = []
+    by_size = {}
+    for name, r in spread.relative.items():
+        by_size.setdefault(r, []).append(name)
+    sign = "±" if spread.distribution == "uniform" else "σ = "
+    parts += [f"{', '.join(names)} {sign}{100 * r:g} %" for r, names in by_size.items()]
+    if spread.friction is not None:
+        parts.append(f"μ ∈ [{spread.friction[0]:g}, {spread.friction[1]:g}]")
+    if spread.slider_force is not None:
+        parts.append(f"slider force ∈ [{spread.slider_force[0]:g}, {spread.slider_force[1]:g}] N")
+    if spread.q0:
+        parts.append(f"q0 ±{spread.q0:g} rad")
+    return ", ".join(parts) or "nothing varied"
+
+
 def _cmd_montecarlo(args) -> int:
+    import dataclasses
+
     import jax
     import numpy as np
 
+    from .. import paper
     from ..io import write_json, write_npz
     from ..kinematics import check_assembly
     from ..mechanisms import mechanism
@@ -743,10 +765,13 @@ def _cmd_montecarlo(args) -> int:
         _at_least(args.chunk, "chunk", 1)
     _positive(args.memory_mb, "memory-mb")
     _at_least(args.step_check, "step-check", 0)
-    spread = Spread(relative=_spreads(args.spread), distribution=args.distribution,
-                    friction=_range(args.friction, "friction") if args.friction else None,
-                    q0=args.q0_spread,
-                    slider_force=_range(args.slider_force, "slider-force") if args.slider_force else None)
+    if args.spread or args.friction or args.slider_force or args.q0_spread:
+        spread = Spread(relative=_spreads(args.spread), distribution=args.distribution,
+                        friction=_range(args.friction, "friction") if args.friction else None,
+                        q0=args.q0_spread,
+                        slider_force=_range(args.slider_force, "slider-force") if args.slider_force else None)
+    else:  # nothing given to vary: the paper's robustness study, not N copies of the nominal plant
+        spread = dataclasses.replace(paper.robustness_spread(mech), distribution=args.distribution)
     validate_spread(spread, mech)
     check_assembly(mech, geo.q0)
     _check_lambda_d(args.lambda_d, mech)
@@ -758,9 +783,8 @@ def _cmd_montecarlo(args) -> int:
     out = _shared_output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
     processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
-    print(f"{args.n} samples of {mech.name} on {len(jax.devices())} device(s){processes}, dt = {dt:g} s "
-          f"({args.integrator}{note}) ...",
-          file=sys.stderr)
+    print(f"{args.n} samples of {mech.name} ({_spread_text(spread)}) on {len(jax.devices())} device(s){processes}, "
+          f"dt = {dt:g} s ({args.integrator}{note}) ...", file=sys.stderr)
     result = monte_carlo(mech, gains, setpoint(geo.q_target, args.lambda_d), spread, args.n, args.seed,
                          t_final=args.t_final, dt=dt, integrator=args.integrator, chunk_size=args.chunk,
                          memory_mb=args.memory_mb, out_dir=out,
