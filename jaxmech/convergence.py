@@ -48,6 +48,10 @@ TOLERANCES = {
 
 TOO_LONG = "refined run beyond MAX_STEPS"
 
+MESSAGE_FIGURES = 4
+"""Failing figures :meth:`StepConvergence.message` names (the rest counted; :meth:`StepConvergence.as_dict` has
+every one)."""
+
 
 def _floor(key, sample_dt):
     return sample_dt * (1 + 1e-9) if key in TIMES else TOLERANCES.get(key, 0.0)
@@ -127,7 +131,9 @@ class StepConvergence:
             i = int(np.nanargmax(gap)) if c.ndim else None
             c, f = (c, f) if i is None else (c[i], f[i])
             parts.append(f"{k} {float(c):.4g} against {float(f):.4g}")
-        return f"NOT converged: {where}: " + "; ".join(parts)
+        shown = 1 + MESSAGE_FIGURES if self.unresolved else MESSAGE_FIGURES
+        more = f"; and {len(parts) - shown} more figures" if len(parts) > shown else ""
+        return f"NOT converged: {where}: " + "; ".join(parts[:shown]) + more
 
 
 def _jsonable(d):

@@ -96,6 +96,16 @@ def test_the_paper_gains_are_converged_at_the_mechanisms_step():
     assert check.message().startswith("converged: dt = 0.001 s against dt = 0.00025 s agree within 2 %")
 
 
+def test_message_names_a_few_failing_figures_and_counts_the_rest():
+    """A diverged run fails every figure: the line names four, counts the rest; as_dict() keeps them all."""
+    coarse, fine = {f"figure{i}": 1.0 for i in range(7)}, {f"figure{i}": 2.0 for i in range(7)}
+    check = convergence.compare(coarse, fine, 1e-3, 2.5e-4, 5e-3)
+    message = check.message()
+    assert [f"figure{i} 1 against 2" in message for i in range(7)] == [True] * 4 + [False] * 3
+    assert message.endswith("; and 3 more figures")
+    assert check.as_dict()["failing"] == list(coarse)
+
+
 def test_compare_tolerances():
     coarse = {"settling_time_2pct": np.array([0.30, 0.30, np.inf]), "peak_torque": np.array([2.0, 2.0, 2.0]),
               "overshoot": np.array([0.0, 5e-5, 0.0])}

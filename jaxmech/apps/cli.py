@@ -680,7 +680,8 @@ def _cmd_simulate(args) -> int:
     m = summary["metrics"]
     motion = (f"tracking error (second half of the run): max |θ − θ_d| {m['tracking_error']:.3g} rad" if tracking else
               f"settling (2 %): {m['settling_time_2pct']:.3f} s, overshoot {100 * m['overshoot']:.2f} %")
-    print(f"{motion}, peak |τ| {m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N")
+    stopped = "" if traj.status_message() == "ok" else f" (of the run up to t = {float(traj.t_status):g} s, where it stopped)"
+    print(f"{motion}, peak |τ| {m['peak_torque']:.4g} N·m, final |λ − λ_d| {m['force_error_final']:.3g} N{stopped}")
     if check is not None:
         print(f"step check: {check.message()}"  # advice only where the step limit, not the run, failed it
               + (f": {_rerun_hint(check.failing, check.refined_dt, args.integrator)}" if TOO_LONG in check.failing else ""))
