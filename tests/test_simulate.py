@@ -181,6 +181,11 @@ def test_singular_run_stops_and_reports():
         (dict(regressor="exact"), "unknown regressor 'exact'"),
         (dict(integrator="rk45"), "unknown integrator 'rk45'"),
         (dict(q0=[1.0, 2.0]), "must have length 1"),
+        (dict(qd0=[float("nan")]), r"qd0=\[nan\] is not finite"),
+        # a NaN λ_d left the motion finite and the status ok, with NaN torques and forces
+        (dict(reference=jm.setpoint(5.76, float("nan"))), r"reference lambda_d=\[nan\] is not finite"),
+        (dict(reference=jm.periodic(5.76, float("inf"), 1.0, 15.0)), r"reference amplitude=\[inf\] is not finite"),
+        (dict(loads=jm.Loads(coulomb=float("inf"))), "loads coulomb=inf is not finite"),
     ],
 )
 def test_bad_simulation_input(kwargs, match):

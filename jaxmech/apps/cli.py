@@ -89,6 +89,8 @@ def _check_lambda_d(lambda_d, mech) -> None:
     if np.size(lambda_d) not in (1, mech.m):
         raise ValueError(f"--lambda-d {','.join(f'{v:g}' for v in np.ravel(lambda_d))}: {mech.name} has {mech.m} "
                          f"constraint(s): give one value or {mech.m}")
+    if not np.all(np.isfinite(lambda_d)):
+        raise ValueError(f"--lambda-d {','.join(f'{v:g}' for v in np.ravel(lambda_d))} is not finite")
 
 
 def _gain_value(text: str):
@@ -412,7 +414,8 @@ def _weights(items) -> dict:
 
 def _positive(value, flag, strict=True):
     if not (math.isfinite(value) and (value > 0 if strict else value >= 0)):
-        raise ValueError(f"--{flag}={value} must be {'> 0' if strict else '>= 0'}")
+        raise ValueError(f"--{flag}={value} " + ("is not finite" if not math.isfinite(value) else
+                                                  f"must be {'> 0' if strict else '>= 0'}"))
     return value
 
 
@@ -601,7 +604,7 @@ def _cmd_simulate(args) -> int:
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
-    from ..simulate import MAX_STEPS, check_gains, simulate
+    from ..simulate import MAX_STEPS, check_finite, check_gains, simulate
     from .plotting import panel_figure
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
@@ -614,6 +617,10 @@ def _cmd_simulate(args) -> int:
         if np.size(v) != geo.dof:
             raise ValueError(f"--{what} {v}: {mech.name} has {geo.dof} independent coordinate(s) "
                              f"{geo.coordinates[geo.n_dependent:]}")
+    for what, v in (("q0", q0), ("target", target), ("qd0", qd0), ("amplitude", args.amplitude),
+                    ("slider-force", args.slider_force)):
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"--{what} {v} is not finite")
     _check_lambda_d(args.lambda_d, mech)
     check_assembly(mech, np.atleast_1d(q0))
     if args.reference == "setpoint":
@@ -630,6 +637,7 @@ def _cmd_simulate(args) -> int:
         raise ValueError(f"{mech.name} has no sliders: --friction, --viscous and --slider-force do not apply")
     loads = Loads(slider_force=args.slider_force, coulomb=args.friction, viscous=args.viscous,
                   smoothing=args.smoothing, friction=bool(args.friction or args.viscous)) if has_loads else None
+    check_finite(np.atleast_1d(q0), np.atleast_1d(qd0), ref, loads)
     gains = _gains(args)
     check_gains(gains, mech, args.switching)
     _positive(args.t_final, "t-final")
