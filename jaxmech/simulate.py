@@ -476,14 +476,14 @@ def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
         raise ValueError("gain alpha=0: the regressor Y1 = (...)/alpha is undefined")
 
 
-def check_finite(q0=None, qd0=None, reference: Reference | None = None, loads: Loads | None = None) -> None:
-    """Raise ``ValueError`` naming the first non-finite initial state, reference value or load (concrete values
-    only; under ``jit``/``vmap`` they are not known).  A NaN multiplier target λ_d left the motion finite (the force
-    loop does not enter the reduced dynamics) and the run's status ok, with NaN torques and forces."""
+def check_finite(q0=None, qd0=None, loads: Loads | None = None) -> None:
+    """Raise ``ValueError`` naming the first non-finite initial state or load (concrete values only; under
+    ``jit``/``vmap`` they are not known).  A reference's values are checked where it is built
+    (:mod:`jaxmech.reference`): a NaN multiplier target λ_d had left the motion finite (the force loop does not
+    enter the reduced dynamics) and the run's status ok, with NaN torques and forces."""
     named = [("q0", q0), ("qd0", qd0)]
-    for owner, value in (("reference", reference), ("loads", loads)):
-        if value is not None:
-            named += [(f"{owner} {f.name}", getattr(value, f.name)) for f in dataclasses.fields(value)]
+    if loads is not None:
+        named += [(f"loads {f.name}", getattr(loads, f.name)) for f in dataclasses.fields(loads)]
     for name, value in named:
         if value is None or isinstance(value, (str, bool)) or callable(value) or not all_concrete(value):
             continue
@@ -592,7 +592,7 @@ def simulate(
     if q0.shape != (plant.dof,) or qd0.shape != (plant.dof,):
         raise ValueError(f"q0 and qd0 must have length {plant.dof} for {plant.name}; got {q0.shape} and {qd0.shape}")
     concrete = all_concrete(q0, plant)
-    check_finite(q0, qd0, reference, loads)
+    check_finite(q0, qd0, loads)
     if all_concrete(gains):
         check_gains(gains, plant, switching)
         # strongly typed arrays: gains given as Python numbers (weakly typed) and as arrays, such as the paper's and

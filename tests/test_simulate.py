@@ -182,9 +182,6 @@ def test_singular_run_stops_and_reports():
         (dict(integrator="rk45"), "unknown integrator 'rk45'"),
         (dict(q0=[1.0, 2.0]), "must have length 1"),
         (dict(qd0=[float("nan")]), r"qd0=\[nan\] is not finite"),
-        # a NaN λ_d left the motion finite and the status ok, with NaN torques and forces
-        (dict(reference=jm.setpoint(5.76, float("nan"))), r"reference lambda_d=\[nan\] is not finite"),
-        (dict(reference=jm.periodic(5.76, float("inf"), 1.0, 15.0)), r"reference amplitude=\[inf\] is not finite"),
         (dict(loads=jm.Loads(coulomb=float("inf"))), "loads coulomb=inf is not finite"),
     ],
 )
@@ -193,6 +190,17 @@ def test_bad_simulation_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         jm.simulate(SC, args.pop("gains"), args.pop("reference"), args.pop("q0"), args.pop("qd0"), **args)
+
+
+def test_a_reference_with_a_non_finite_value_is_refused_where_it_is_built():
+    """A NaN λ_d had left the motion finite (the force loop does not enter the reduced dynamics) and the run's status
+    ok, with NaN torques and forces."""
+    nan, inf = float("nan"), float("inf")
+    for build, match in ((lambda: jm.setpoint(5.76, nan), "setpoint reference: lambda_d=nan is not finite"),
+                         (lambda: jm.periodic(5.76, inf, 1.0, 15.0), "periodic reference: amplitude=inf"),
+                         (lambda: jm.quintic(4.712, nan, 0.5), "quintic reference: q_end=nan")):
+        with pytest.raises(ValueError, match=match):
+            build()
 
 
 def test_cannot_assemble_initial_angle():
