@@ -489,6 +489,13 @@ def _refined_loss(make_checked_loss, dt, draws=None, replicated=None, z=None, ji
     return jitted if z is None else jitted.lower(_placed(z, replicated), draws).compile()
 
 
+def _ranked(history):
+    """The iterates at the final ``ε`` (no continuation factor) with a finite loss: those whose runs all ended ok
+    first, each group by loss."""
+    final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
+    return sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))
+
+
 def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated=None, compiled=None, jit=jax.jit):
     """``(step, z, step_check)``: the lowest-loss iterate whose training runs all ended ok and whose loss at
     ``dt / 4`` agrees with its loss at ``dt`` (:data:`jaxmech.convergence.RTOL`), among the
@@ -500,8 +507,7 @@ def _checked_best(history, z_last, make_checked_loss, dt, draws=None, replicated
     ``draws`` as its argument (``None``: the loss's own plants); ``replicated``: where an iterate goes (several
     devices); ``jit`` compiles the programs.
     """
-    final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
-    ranked = sorted(final, key=lambda h: ("not_ok" in h, h["loss"]))[:STEP_CHECK_CANDIDATES]
+    ranked = _ranked(history)[:STEP_CHECK_CANDIDATES]
     refined_dt = dt / convergence.REFINE
     at_refined_jit = compiled or _refined_loss(make_checked_loss, dt, jit=jit)
     place = functools.partial(_placed, replicated=replicated)
@@ -530,8 +536,7 @@ def _unchecked_best(history, z_last, dt):
     """``(step, z, step_check)`` where the loss at ``dt / 4`` is beyond :data:`jaxmech.MAX_STEPS` steps: the
     lowest-loss iterate at the final ``ε`` whose runs ended ok (as :func:`_checked_best` ranks them), marked not
     converged with ``failing = ["refined run beyond MAX_STEPS"]``; without history, the initial one."""
-    final = [h for h in history if "widen" not in h and math.isfinite(h["loss"])]
-    best = min(final, key=lambda h: ("not_ok" in h, h["loss"]), default=None)
+    best = next(iter(_ranked(history)), None)
     step, z, coarse = (None, z_last, None) if best is None else (best["step"], jnp.asarray(best["z"]), best["loss"])
     return step, z, {"step": step, "dt": dt, "refined_dt": dt / convergence.REFINE, "loss_at_dt": coarse,
                      "loss_at_refined_dt": None, "not_ok": 0 if best is None else best.get("not_ok", 0),

@@ -604,7 +604,7 @@ def _cmd_simulate(args) -> int:
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
-    from ..simulate import MAX_STEPS, check_finite, check_gains, simulate
+    from ..simulate import MAX_STEPS, check_gains, simulate
     from .plotting import panel_figure
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
@@ -637,7 +637,6 @@ def _cmd_simulate(args) -> int:
         raise ValueError(f"{mech.name} has no sliders: --friction, --viscous and --slider-force do not apply")
     loads = Loads(slider_force=args.slider_force, coulomb=args.friction, viscous=args.viscous,
                   smoothing=args.smoothing, friction=bool(args.friction or args.viscous)) if has_loads else None
-    check_finite(np.atleast_1d(q0), np.atleast_1d(qd0), loads)
     gains = _gains(args)
     check_gains(gains, mech, args.switching)
     _positive(args.t_final, "t-final")
