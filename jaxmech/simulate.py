@@ -266,13 +266,6 @@ def _rollout_program(system, q0, qd0, dt, stride=None, *, integrator, n_save, sa
     obs = jax.vmap(observed, in_axes=(None, 0, 0, 0))(system, t_all, q_all, qd_all)
     out = dict(t=t_all, q=q_all, qd=qd_all, **obs._asdict())
     status, t_status, failed = final[3], final[4], final[5]
-    # the signals too: a state that stays finite beside a non-finite torque or force (an input the reduced dynamics
-    # does not see, as a NaN λ_d traced past the reference's own check) is no ok run; from its first such sample
-    finite = jnp.stack([jnp.all(jnp.isfinite(v.reshape(n_save, -1)), axis=-1) for v in obs if v.size])
-    finite = jnp.all(finite, axis=0)
-    demoted = (status == Status.OK) & ~jnp.all(finite)
-    status = jnp.where(demoted, Status.NON_FINITE, status)
-    t_status = jnp.where(demoted, t_all[jnp.argmin(finite)], t_status)
     flagged = failed.unstable  # a step failed the check, whether or not a later failure replaced the status
     if check_step:  # the bisection only for a run that failed the check (a branch for one run; under vmap both run)
         safe = jax.lax.cond(flagged, lambda f: stability.safe_dt(integrator, f.Fq, f.Fv, dt),

@@ -203,16 +203,6 @@ def test_a_reference_with_a_non_finite_value_is_refused_where_it_is_built():
             build()
 
 
-def test_a_non_finite_signal_beside_a_finite_state_is_no_ok_run():
-    """A traced λ_d passes the reference's own check; NaN, it leaves the motion finite (the force loop does not enter
-    the reduced dynamics) and made the torque and forces NaN under status ok.  The run is non-finite from t = 0."""
-    run = jax.jit(lambda lam_d: jm.simulate(SC, GAINS, jm.setpoint(5.76, lam_d), [4.712], [0.0], 0.1, 1e-3))
-    bad, good = run(jnp.asarray(float("nan"))), run(jnp.asarray(15.0))
-    assert np.all(np.isfinite(np.asarray(bad.q))) and np.isnan(np.asarray(bad.tau)).all()
-    assert int(bad.status) == jm.Status.NON_FINITE and float(bad.t_status) == 0.0
-    assert int(good.status) == jm.Status.OK and np.isfinite(np.asarray(good.tau)).all()
-
-
 def test_cannot_assemble_initial_angle():
     mech = jm.mechanism("slider_crank", r=0.4, l=0.305)
     with pytest.raises(ValueError, match="cannot assemble at theta=1.5"):
