@@ -95,9 +95,10 @@ def validate_spread(spread: Spread, mech: Mechanism) -> None:
     for what, rng in (("friction", spread.friction), ("slider_force", spread.slider_force)):
         if rng is not None:
             lo, hi = rng
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ValueError(f"{what} range {lo}:{hi} " + ("must have lo <= hi" if math.isfinite(lo) and math.isfinite(hi)
-                                                                 else "is not finite"))
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ValueError(f"{what} range {lo}:{hi} is not finite")
+            if not lo <= hi:
+                raise ValueError(f"{what} range {lo}:{hi} must have lo <= hi")
             if what == "friction" and lo < 0:
                 raise ValueError(f"friction range {lo}:{hi} must be non-negative")
             if not mech.geometry.sliders:

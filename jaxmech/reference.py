@@ -71,8 +71,8 @@ def _ref(kind, q_start, q_end, duration=1.0, amplitude=0.0, period=1.0, lambda_d
         names = ("q_start", "q_end", "duration", "amplitude", "period", "lambda_d", "lambda_amplitude", "lambda_period",
                  "points")
         for name, x in zip(names, values):
-            if not np.all(np.isfinite(np.asarray(x, dtype=dtype))):
-                raise ValueError(f"{kind} reference: {name}={np.asarray(x, dtype=dtype).tolist()} is not finite")
+            if not np.all(np.isfinite(v := np.asarray(x, dtype=dtype))):
+                raise ValueError(f"{kind} reference: {name}={v.tolist()} is not finite")
         f = lambda x: jax.device_put(np.atleast_1d(np.asarray(x, dtype=dtype)))  # noqa: E731
         g = lambda x: jax.device_put(np.atleast_1d(np.asarray(x, dtype=dtype))[0])  # noqa: E731
         flat = jax.device_put(np.asarray(points, dtype=dtype).reshape(-1))

@@ -485,7 +485,7 @@ def check_finite(q0=None, qd0=None, loads: Loads | None = None) -> None:
     if loads is not None:
         named += [(f"loads {f.name}", getattr(loads, f.name)) for f in dataclasses.fields(loads)]
     for name, value in named:
-        if value is None or isinstance(value, (str, bool)) or callable(value) or not all_concrete(value):
+        if value is None or isinstance(value, bool) or not all_concrete(value):  # Loads.friction: a static switch
             continue
         v = np.asarray(value, float)
         if not np.all(np.isfinite(v)):

@@ -430,26 +430,23 @@ INTEGRATOR_HELP = ("fixed-step integrator (default auto: rk4, or exprb43_sat at 
                    "printed; docs/integrators.md)")
 
 
-def _integrator(args, mech, q_start, q_end, **closed_loop) -> str:
-    """Resolve ``--integrator auto`` (:func:`jaxmech.suggested_integrator`) into ``args.integrator``; return the
-    note the progress line adds when auto chose other than rk4."""
-    from ..simulate import STIFF_DT, suggested_integrator
+def _step(args, mech, q_start, q_end, save_dt=None, **closed_loop):
+    """``(dt, save_every, note)`` after checking the horizon, the step and the sample interval, with
+    ``--integrator auto`` resolved into ``args.integrator`` (:func:`jaxmech.suggested_integrator`; RK4 under
+    ``--mode reverse``: ``exprb43_sat`` takes forward-mode gradients only) and ``note`` what the progress line adds
+    when auto chose other than RK4.
 
-    if args.integrator != "auto":
-        return ""
-    reverse = getattr(args, "mode", None) == "reverse"  # exprb43_sat takes forward-mode gradients only
-    args.integrator = "rk4" if reverse else suggested_integrator(mech, q_start, q_end, t_final=args.t_final, **closed_loop)
-    return "" if args.integrator == "rk4" else f"; auto: rk4 would need a step below {STIFF_DT:g} s"
+    No ``--dt``: :func:`jaxmech.suggested_dt` for the closed loop (``closed_loop``: its gains, reference,
+    loads, switching, regressor), which accounts for the boundary layer's rate."""
+    from ..simulate import MAX_STEPS, STIFF_DT, check_horizon, save_stride, suggested_dt, suggested_integrator
 
-
-def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None, **closed_loop):
-    """``(dt, save_every)`` after checking the horizon, the step and the sample interval.
-
-    No ``dt``: :func:`jaxmech.suggested_dt` for the closed loop (``closed_loop``: its gains, reference,
-    loads, switching), which accounts for the boundary layer's rate."""
-    from ..simulate import MAX_STEPS, check_horizon, save_stride, suggested_dt
-
-    _positive(t_final, "t-final")
+    t_final = _positive(args.t_final, "t-final")
+    note = ""
+    if args.integrator == "auto":
+        reverse = getattr(args, "mode", None) == "reverse"
+        args.integrator = "rk4" if reverse else suggested_integrator(mech, q_start, q_end, t_final=t_final, **closed_loop)
+        note = "" if args.integrator == "rk4" else f"; auto: rk4 would need a step below {STIFF_DT:g} s"
+    integrator, dt = args.integrator, args.dt
     suggested = dt is None
     if suggested:
         dt = suggested_dt(mech, q_start, q_end, integrator, t_final=t_final, **closed_loop)
@@ -464,7 +461,7 @@ def _step(mech, dt, q_start, q_end, integrator, t_final, save_dt=None, **closed_
                          f"mode along the move from {q_start} to {q_end} rad, needs {round(t_final / dt)} steps for "
                          f"--t-final {t_final:g}: beyond the limit of {MAX_STEPS}; shorten --t-final, start nearer "
                          f"the target, widen the boundary layer (--eps), or take --integrator exprb43_sat (1 ms)") from e
-    return dt, save_every
+    return dt, save_every, note
 
 
 def _gains(args):
@@ -639,11 +636,8 @@ def _cmd_simulate(args) -> int:
                   smoothing=args.smoothing, friction=bool(args.friction or args.viscous)) if has_loads else None
     gains = _gains(args)
     check_gains(gains, mech, args.switching)
-    _positive(args.t_final, "t-final")
-    note = _integrator(args, mech, q0, target, gains=gains, reference=ref, loads=loads, switching=args.switching,
-                       regressor=args.regressor)
-    dt, save_every = _step(mech, args.dt, q0, target, args.integrator, args.t_final, args.save_dt, gains=gains,
-                           reference=ref, loads=loads, switching=args.switching, regressor=args.regressor)
+    dt, save_every, note = _step(args, mech, q0, target, args.save_dt, gains=gains, reference=ref, loads=loads,
+                                 switching=args.switching, regressor=args.regressor)
     out = _output(args.out or Path("out") / f"simulate-{mech.name}")
 
     n_steps = round(args.t_final / dt)
@@ -785,9 +779,7 @@ def _cmd_montecarlo(args) -> int:
     _check_lambda_d(args.lambda_d, mech)
     gains = _gains(args)
     check_gains(gains, mech)
-    _positive(args.t_final, "t-final")
-    note = _integrator(args, mech, geo.q0, geo.q_target, gains=gains)
-    dt, _ = _step(mech, args.dt, geo.q0, geo.q_target, args.integrator, args.t_final, gains=gains)
+    dt, _, note = _step(args, mech, geo.q0, geo.q_target, gains=gains)  # auto: chosen for the nominal plant
     out = _shared_output(args.out or Path("out") / f"montecarlo-{mech.name}")
 
     processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
@@ -893,9 +885,7 @@ def _cmd_tune(args) -> int:
         _at_least(args.compare_budget, "compare-budget", 1)
     if args.torque_limit is not None:
         _positive(args.torque_limit, "torque-limit")
-    _positive(args.t_final, "t-final")
-    note = _integrator(args, mech, geo.q0, geo.q_target)  # at the paper's gains, where tuning starts
-    dt, save_every = _step(mech, args.dt, geo.q0, geo.q_target, args.integrator, args.t_final, paper.SAVE_DT)
+    dt, save_every, note = _step(args, mech, geo.q0, geo.q_target, paper.SAVE_DT)  # the paper's gains, where tuning starts
     out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
     plants = f"{args.batch} plants" if spread is not None else "the nominal plant"
     print(f"tuning {', '.join(names)} of {mech.name} on {plants}, {args.t_final:g} s at dt = {dt:g} s "
