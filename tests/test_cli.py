@@ -345,6 +345,10 @@ def test_tune_writes_gains_and_resumes(tmp_path, capsys):
     assert main(["tune", "slider_crank", "--steps", "4", "--t-final", "0.5", "--resume", *tuned, "--out", str(out)]) == 0
     assert len(json.loads((out / "history.json").read_text())["history"]) == 4
     assert main(["tune", "slider_crank", "--tune", "Lambda,mass", "--out", str(tmp_path / "x")]) == 2
+    capsys.readouterr()
+    # no step: the initial gains, checked and reported (best_step None; it raised TypeError in the summary line)
+    assert main(["tune", "slider_crank", "--steps", "0", "--t-final", "0.5", *tuned, "--out", str(tmp_path / "zero")]) == 0
+    assert "tuned (no step taken: the initial gains) Lambda=5, K=20, eps=0.05" in capsys.readouterr().out
     assert (out / "loss.png").exists() and comparison["target"] == min(comparison["best"]["random search"],
                                                                       comparison["best"]["Nelder-Mead"])
 

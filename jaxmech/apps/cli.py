@@ -948,8 +948,9 @@ def _cmd_tune(args) -> int:
     shown = {k: (f"{v:.4g}" if isinstance(v, float) else _gain_text(v) if isinstance(v, list)
                  else f"schedule [{min(v['values']):.4g} … {max(v['values']):.4g}]") for k, v in gains.items()}
     # the step as the progress lines number it (from 1; history.json's "step" and "best_step" count from 0)
-    print(f"tuned (best training loss, step {result.best_step + 1}/{len(result.history)}) "
-          f"{', '.join(f'{k}={v}' for k, v in shown.items())}{move}")
+    which = ("no step taken: the initial gains" if result.best_step is None else
+             f"best training loss, step {result.best_step + 1}/{len(result.history)}")
+    print(f"tuned ({which}) {', '.join(f'{k}={v}' for k, v in shown.items())}{move}")
     if result.at_bounds:
         print("at a bound, where the gradient no longer moves it (--bound NAME=LO:HI widens a bound): "
               + describe_at_bounds(result.at_bounds))
