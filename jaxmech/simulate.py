@@ -105,6 +105,8 @@ class Trajectory:
         if code == Status.OK:
             return "ok"
         text = f"{code.label} at t = {float(np.asarray(self.t_status)):.6g} s"
+        if code == Status.NON_FINITE and float(np.asarray(self.t_status)) == 0.0:
+            text += ": a parameter, a reference value or the initial state is inf or NaN"
         rate = float(np.asarray(self.status_rate))
         if code != Status.UNSTABLE_STEP and rate > 0:  # the cause may be the step or the mechanism (a dead point)
             text += (f", after a step beyond {self.integrator}'s stability: the closed loop's fastest mode had rate "
@@ -642,5 +644,16 @@ def closed_loop_rollout(plant, gains, reference, q0, qd0, dt, n_save: int, save_
         save_every=int(save_every) if static else None, checkpoint=checkpoint, fuse=fuse, step_check=step_check,
         group_checks=direct,
     )
+    if not direct:  # traced inputs escape the checks of simulate's arguments
+        status, t_status = _fail_non_finite_inputs((system, q0, qd0), status, t_status)
     return Trajectory(**out, status=status, t_status=t_status, status_rate=status_rate, safe_dt=safe_dt,
                       sliders=plant.geometry.sliders, integrator=integrator)
+
+
+def _fail_non_finite_inputs(inputs, status, t_status):
+    """``status`` non-finite at ``t = 0`` where a floating-point leaf of ``inputs`` is inf or NaN: a NaN ``λ_d``
+    traced under ``jit`` enters only the force loop's signals (λ_c, τ, f), so the motion, and with it the loop's own
+    check, stays finite.  Outside the rollout's program: inside it, XLA:CPU compiled the loop an ulp differently."""
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(inputs)
+                                if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]))
+    return jnp.where(finite, status, Status.NON_FINITE), jnp.where(finite, t_status, 0.0)

@@ -14,7 +14,7 @@ class Status(enum.IntEnum):
 
     OK = 0
     SINGULAR = 1  # the constraint Jacobian Φ_p lost rank: L is singular (a dead point)
-    NON_FINITE = 2  # a state became inf or NaN
+    NON_FINITE = 2  # a state became inf or NaN, or a parameter of the run is (then at t = 0)
     UNSTABLE_STEP = 3  # the fixed step is beyond the integrator's stability limit for the closed loop's fastest mode
     CANNOT_ASSEMBLE = 4  # the mechanism cannot assemble at the initial angle (Monte-Carlo draws)
 

@@ -203,6 +203,25 @@ def test_a_reference_with_a_non_finite_value_is_refused_where_it_is_built():
             build()
 
 
+def test_a_non_finite_value_traced_under_vmap_fails_its_sample_from_the_start():
+    """Traced values escape the checks of the arguments: a NaN λ_d (also from a vmapped or jitted caller) had given
+    status ok with NaN torques, the motion finite.  Its sample is non-finite at t = 0; the others are untouched."""
+    import dataclasses
+
+    def run(lambda_d):
+        return jm.simulate(SC, GAINS, dataclasses.replace(REF, lambda_d=lambda_d), [4.712], [0.0], 0.02, 1e-3)
+
+    batch = jax.vmap(run)(jnp.array([15.0, jnp.nan]))
+    assert np.asarray(batch.status).tolist() == [jm.Status.OK, jm.Status.NON_FINITE]
+    assert np.asarray(batch.t_status).tolist() == [np.inf, 0.0]
+    assert np.isnan(np.asarray(batch.tau[1])).all() and np.isfinite(np.asarray(batch.q[1])).all()
+    one = run(15.0)
+    np.testing.assert_allclose(np.asarray(batch.tau[0]), np.asarray(one.tau), rtol=1e-12)
+    bad = jax.tree_util.tree_map(lambda x: x[1], batch)
+    assert bad.status_message() == ("non-finite at t = 0 s: a parameter, a reference value or the initial state is "
+                                    "inf or NaN")
+
+
 def test_cannot_assemble_initial_angle():
     mech = jm.mechanism("slider_crank", r=0.4, l=0.305)
     with pytest.raises(ValueError, match="cannot assemble at theta=1.5"):

@@ -824,7 +824,7 @@ def _cmd_animate(args) -> int:
     from .. import paper
     from ..mechanisms import mechanism
     from ..reference import setpoint
-    from ..simulate import check_gains, simulate, suggested_dt
+    from ..simulate import check_gains, simulate, suggested_dt, suggested_integrator
     from .animate import animate
 
     out = Path(args.out)
@@ -841,13 +841,20 @@ def _cmd_animate(args) -> int:
         raise ValueError(f"--target {target}: {mech.name} has {geo.dof} independent coordinate(s)")
     gains = _gains(args)
     check_gains(gains, mech)
-    dt = suggested_dt(mech, geo.q0, target, gains=gains)
+    # as simulate's --integrator auto: the quick-return's layer would hold RK4 at 5e-7 s (3 M steps for 1.5 s)
+    integrator = suggested_integrator(mech, geo.q0, target, gains=gains, t_final=args.t_final)
+    dt = suggested_dt(mech, geo.q0, target, integrator, gains=gains, t_final=args.t_final)
     frame_steps = max(1, round(1.0 / (args.fps * dt)))
     t_final = max(1, round(args.t_final / dt) // frame_steps) * frame_steps * dt
-    traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps)
+    traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps,
+                    integrator=integrator)
     animate(mech, traj, out, fps=args.fps,
             title=f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, ε = {gains.eps:g}")
-    print(f"wrote {out} ({len(traj.t)} frames)")
+    print(f"wrote {out} ({len(traj.t)} frames; {round(t_final / dt)} {integrator} steps of {dt:g} s)")
+    if traj.status_message() != "ok":
+        print(f"jaxmech: simulation stopped: {traj.status_message()} (the frames up to then are in {out})",
+              file=sys.stderr)
+        return 1
     return 0
 
 
