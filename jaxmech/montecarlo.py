@@ -52,7 +52,7 @@ from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
 from .simulate import (MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, fused_by_default,
-                       merged_compiler_options, option_items, save_stride, suggested_dt)
+                       merged_compiler_options, option_items, resolved_step, save_stride)
 from .status import Status
 
 CANDIDATES = 32
@@ -263,7 +263,7 @@ def monte_carlo(
     t_final: float = 2.0,
     dt: float | None = None,
     save_dt: float = 0.005,
-    integrator: str = "rk4",
+    integrator: str | None = None,
     switching: str = "sat",
     regressor: str = "reference",
     chunk_size: int | None = None,
@@ -280,6 +280,8 @@ def monte_carlo(
         q0, qd0: nominal initial state (default: the geometry's ``q0`` at rest).
         t_final, dt: horizon and fixed step [s]; ``dt=None`` takes :func:`jaxmech.suggested_dt`
             for the nominal move.
+        integrator: as :func:`jaxmech.simulate`'s (``None``: ``"auto"`` where ``dt`` is ``None``, else ``"rk4"``),
+            chosen for the nominal plant.
         save_dt: metric resolution [s] (trajectories are sampled this often).
         chunk_size: samples per chunk (default: from ``memory_mb``), rounded up to a
             multiple of the device count.
@@ -293,16 +295,15 @@ def monte_carlo(
             (e.g. :func:`jaxmech.quick_compiler_options` for a small study, short beside its compilation).
 
     Returns:
-        :class:`MonteCarloResult` (``.summary`` holds the statistics).
+        :class:`MonteCarloResult` (``.summary`` holds the statistics, the step ``dt`` and the ``integrator`` run).
     """
     if not (isinstance(n, (int, np.integer)) and n > 0):
         raise ValueError(f"n={n} must be a positive integer")
     validate_spread(spread, mech)
     q0 = np.atleast_1d(np.asarray(mech.geometry.q0 if q0 is None else q0, float))
     qd0 = np.atleast_1d(np.asarray(np.zeros(mech.dof) if qd0 is None else qd0, float))
-    if dt is None:
-        dt = suggested_dt(mech, q0, reference.q_end, integrator, gains=gains, reference=reference, switching=switching,
-                          regressor=regressor, t_final=t_final)
+    integrator, dt = resolved_step(mech, q0, reference.q_end, integrator, dt, gains=gains, reference=reference,
+                                   switching=switching, regressor=regressor, t_final=t_final)
     if not (math.isfinite(save_dt) and save_dt > 0):
         raise ValueError(f"save_dt={save_dt} must be > 0")
     if not (isinstance(step_check, (int, np.integer)) and step_check >= 0):
@@ -382,7 +383,7 @@ def monte_carlo(
         t_status=merged["t_status"], safe_dt=merged["safe_dt"], rejected=merged["rejected"],
         t_envelope=t_all[::envelope_stride],
         theta=merged["theta"], tau=merged["tau"], lam=merged["lam"])
-    result.summary = summarize(result)
+    result.summary = {**summarize(result), "dt": dt, "integrator": integrator}
     if step_check and n_steps * convergence.REFINE > MAX_STEPS:
         result.summary["step_check"] = convergence.StepConvergence(dt, dt / convergence.REFINE, {}, {},
                                                                    (convergence.TOO_LONG,)).as_dict()

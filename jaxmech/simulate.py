@@ -440,6 +440,23 @@ def suggested_integrator(plant: Mechanism, q_start=None, q_end=None, *, switchin
     return "rk4" if suggested_dt(plant, q_start, q_end, "rk4", switching=switching, **closed_loop) >= STIFF_DT else "exprb43_sat"
 
 
+def resolved_step(plant: Mechanism, q_start, q_end, integrator: str | None, dt: float | None,
+                  **closed_loop) -> tuple[str, float]:
+    """``(integrator, dt)`` with their defaults filled in (needs concrete values where one is left to choose):
+    ``integrator=None`` is ``"auto"`` where ``dt`` is ``None``, else ``"rk4"``; ``"auto"`` is
+    :func:`suggested_integrator`'s choice; ``dt=None`` is :func:`suggested_dt` for the integrator.
+    ``closed_loop``: their keyword arguments."""
+    if integrator is None:
+        integrator = "auto" if dt is None else "rk4"
+    if integrator not in (*INTEGRATORS, "auto"):
+        raise ValueError(unknown_name("integrator", integrator, (*INTEGRATORS, "auto")))
+    if integrator == "auto":
+        integrator = suggested_integrator(plant, q_start, q_end, **closed_loop)
+    if dt is None:
+        dt = suggested_dt(plant, q_start, q_end, integrator, **closed_loop)
+    return integrator, dt
+
+
 def check_gains(gains: Gains, mech: Mechanism, switching: str = "sat") -> None:
     """Raise ``ValueError`` naming the first gain that is non-finite, negative or of the wrong shape.
 
@@ -527,7 +544,7 @@ def simulate(
     save_every: int = 1,
     regressor: str = "reference",
     switching: str = "sat",
-    integrator: str = "rk4",
+    integrator: str | None = None,
     checkpoint: bool = False,
     fuse: bool | None = None,
     step_check: bool = True,
@@ -551,10 +568,13 @@ def simulate(
         save_every: keep every k-th step (decimation); :func:`save_stride` picks one.
         regressor: ``"reference"`` (Slotine–Li, default) or ``"desired"`` (Eq. 37).
         switching: ``"sat"`` (default), ``"tanh"``, ``"softsat"`` or ``"sign"``.
-        integrator: a name in :data:`jaxmech.integrators.INTEGRATORS`: ``"rk4"`` (default), ``"rk4_scan"``
+        integrator: ``"auto"`` (:func:`suggested_integrator`: RK4, or ``"exprb43_sat"`` where the ``sat`` law's layer
+            would hold RK4 below :data:`STIFF_DT`, as the quick-return's does; needs concrete values), or a name in
+            :data:`jaxmech.integrators.INTEGRATORS`: ``"rk4"``, ``"rk4_scan"``
             (its stages in a ``lax.scan``: compiles faster, runs slower), ``"euler"``, ``"semi_implicit_euler"``,
             ``"heun"``, or a linearly implicit one for stiff loops (``"ros2"``, ``"rodas3"``, ``"rodas4"``,
-            ``"exprb22"``, ``"exprb32"``, ``"exprb43"``; ``docs/integrators.md``).
+            ``"exprb22"``, ``"exprb32"``, ``"exprb43"``; ``docs/integrators.md``).  ``None`` (default): ``"auto"``
+            where ``dt`` is ``None``, else ``"rk4"``.
         checkpoint: rematerialise each step under reverse-mode differentiation
             (``jax.checkpoint``): memory O(steps) of states only, at about one extra forward pass.
         fuse: evaluate the closed loop (:mod:`jaxmech.closed_loop`: right-hand side, step check and
@@ -581,7 +601,8 @@ def simulate(
             mechanism cannot assemble (checked only for concrete, non-traced inputs).
     """
     for value, names, what in ((regressor, REGRESSORS, "regressor"), (switching, SWITCHING, "switching"),
-                               (integrator, tuple(INTEGRATORS), "integrator"), (reference.kind, KINDS, "reference kind")):
+                               (integrator or "auto", (*INTEGRATORS, "auto"), "integrator"),
+                               (reference.kind, KINDS, "reference kind")):
         if value not in names:
             raise ValueError(unknown_name(what, value, names))
     if controller is not None and controller.geometry is not plant.geometry:
@@ -602,11 +623,12 @@ def simulate(
         gains = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), gains)
     if concrete:
         check_assembly(plant, q0)
-    if dt is None:
-        if not (concrete and all_concrete(reference, gains, controller, loads)):
-            raise ValueError("dt=None picks a safe step from the plant's concrete parameters; under jit or vmap pass dt")
-        dt = suggested_dt(plant, q0, reference.q_end, integrator, gains=gains, reference=reference, controller=controller,
-                          loads=loads, regressor=regressor, switching=switching, t_final=t_final)
+    if (dt is None or integrator == "auto") and not (concrete and all_concrete(reference, gains, controller, loads)):
+        raise ValueError(("dt=None picks a safe step" if dt is None else "integrator='auto' picks an integrator")
+                         + " from the plant's concrete parameters; under jit or vmap pass dt and integrator")
+    integrator, dt = resolved_step(plant, q0, reference.q_end, integrator, dt, gains=gains, reference=reference,
+                                   controller=controller, loads=loads, regressor=regressor, switching=switching,
+                                   t_final=t_final)
     n_steps = check_horizon(t_final, dt, save_every)
     return closed_loop_rollout(plant, gains, reference, q0, qd0, np.asarray(float(dt), dtype), n_steps // save_every + 1,
                                np.asarray(save_every, np.int32) if traced_stride else save_every, controller=controller,

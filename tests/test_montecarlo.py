@@ -316,6 +316,7 @@ def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path, capsys):
         for k, v in whole.metrics.items():
             np.testing.assert_allclose(got["metric_" + k], v, rtol=0, atol=1e-12, equal_nan=True)
     assert summary["ok"] == whole.summary["ok"] == n
+    assert (summary["integrator"], summary["dt"]) == (whole.summary["integrator"], whole.summary["dt"]) == ("rk4", 1e-3)
 
     # a bad spread: one line, exit status 2 (in-process: the command's process was started twice above)
     capsys.readouterr()

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxmech as jm
 from jaxmech import integrators, stability
@@ -96,3 +97,25 @@ def test_suggested_integrator_takes_the_split_exponential_step_where_rk4_would_n
     assert jm.suggested_integrator(qr, switching="tanh") == "rk4"
     assert jm.suggested_dt(sc) == 1e-3 >= STIFF_DT and jm.suggested_integrator(sc) == "rk4"
     assert jm.suggested_dt(qr, integrator="exprb43_sat") == 1e-3
+
+
+def test_simulate_without_dt_takes_the_suggested_integrator_and_its_step(monkeypatch):
+    """``simulate(qr, gains, ref)`` had run 4,000,000 RK4 steps of 5e-7 s (21 s, 4 M samples); with neither ``dt`` nor
+    an integrator it now takes ``suggested_integrator``'s at its step.  A given ``dt`` keeps RK4; ``"auto"`` under
+    ``vmap`` is refused (the rollout itself is replaced: only the choice is tested)."""
+    import importlib
+
+    simulate_module = importlib.import_module("jaxmech.simulate")
+    chosen = []
+    monkeypatch.setattr(simulate_module, "closed_loop_rollout",
+                        lambda *a, integrator, **k: chosen.append((integrator, float(a[5]))))
+    qr, sc = jm.mechanism("quick_return"), jm.mechanism("slider_crank")
+    ref = jm.setpoint(5.76, 15.0)
+    jm.simulate(qr, jm.Gains(), ref, t_final=0.1)
+    jm.simulate(sc, jm.Gains(), ref, t_final=0.1)
+    jm.simulate(qr, jm.Gains(), ref, t_final=0.1, dt=1e-4)
+    jm.simulate(qr, jm.Gains(), ref, t_final=0.1, dt=1e-4, integrator="auto")
+    assert chosen == [("exprb43_sat", 1e-3), ("rk4", 1e-3), ("rk4", 1e-4), ("exprb43_sat", 1e-4)]
+    with pytest.raises(ValueError, match="integrator='auto' picks an integrator from the plant's concrete parameters"):
+        jax.vmap(lambda m2: jm.simulate(sc.with_params(m2=m2), jm.Gains(), ref, t_final=0.1, dt=1e-3,
+                                        integrator="auto"))(jnp.array([1.0, 1.1]))

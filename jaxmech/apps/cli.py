@@ -797,8 +797,8 @@ def _cmd_montecarlo(args) -> int:
               t_envelope=result.t_envelope,
               theta=result.theta, tau=result.tau, lam=result.lam,
               **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
-    write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100], "dt": dt,
-                                      "integrator": args.integrator, "devices": len(jax.devices()), "processes": jax.process_count()})
+    write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100],
+                                      "devices": len(jax.devices()), "processes": jax.process_count()})
     montecarlo_figures(out, result, geo.q_target[0], mech.name)
     st = s["metrics"]["settling_time_2pct_final"]
     pt = s["metrics"]["peak_torque"]
