@@ -419,7 +419,9 @@ def suggested_dt(plant: Mechanism, q_start=None, q_end=None, integrator: str = "
     q_end = (plant.geometry.q_target if reference is None else reference.q_end) if q_end is None else q_end
     reference = setpoint(q_end) if reference is None else reference
     system = ClosedLoop(plant, controller, Gains() if gains is None else gains, reference, loads, regressor, switching)
-    return stability.suggested_dt(stability.path_rate(system, q_start, q_end, t_final), integrator)
+    # a run of 3 ms beside its compilation: XLA's quick options (0.81 -> 0.25 s for the slider-crank, cold cache)
+    return stability.suggested_dt(stability.path_rate(system, q_start, q_end, t_final, quick_compiler_options()),
+                                  integrator)
 
 
 STIFF_DT = 5e-5

@@ -25,6 +25,7 @@ call inside the rollout, whose batched CPU kernel can deadlock a sharded run); m
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -217,7 +218,6 @@ def surface_states(system: ClosedLoop, q_start, q_end, t_final):
     return jax.vmap(at)(ts[T.ravel()], qs[Qs.ravel()])
 
 
-@jax.jit
 def _path_rate(system, q_start, q_end, t_final):
     t, q, qd = surface_states(system, q_start, q_end, t_final)
 
@@ -228,10 +228,17 @@ def _path_rate(system, q_start, q_end, t_final):
     return jnp.nanmax(jax.vmap(rate)(t, q, qd))  # NaN where it cannot assemble
 
 
-def path_rate(system: ClosedLoop, q_start, q_end, t_final: float = 2.0) -> float:
-    """The fastest decaying closed-loop mode on the sliding surface along the move [1/s] (boundary layer included)."""
+@functools.cache
+def _path_rate_compiled_with(options: tuple = ()):
+    return jax.jit(_path_rate, compiler_options=dict(options) or None)
+
+
+def path_rate(system: ClosedLoop, q_start, q_end, t_final: float = 2.0, compiler_options: dict | None = None) -> float:
+    """The fastest decaying closed-loop mode on the sliding surface along the move [1/s] (boundary layer included);
+    ``compiler_options``: XLA options for its compilation (as ``jax.jit``'s)."""
     as_vec = lambda x: jnp.atleast_1d(jnp.asarray(x, jnp.result_type(float)))  # noqa: E731
-    return float(_path_rate(system, as_vec(q_start), as_vec(q_end), jnp.asarray(t_final, jnp.result_type(float))))
+    rate = _path_rate_compiled_with(tuple(sorted((compiler_options or {}).items())))
+    return float(rate(system, as_vec(q_start), as_vec(q_end), jnp.asarray(t_final, jnp.result_type(float))))
 
 
 def suggested_dt(rate: float, integrator: str = "rk4", dt_max: float = 1e-3) -> float:
