@@ -52,7 +52,7 @@ from .loads import Loads
 from .model import Mechanism, unknown_name
 from .reference import Reference
 from .simulate import (MAX_STEPS, batch_compiler_options, check_horizon, closed_loop_rollout, fused_by_default,
-                       merged_compiler_options, option_items, resolved_step, save_stride)
+                       merged_compiler_options, option_items, quick_compiler_options, resolved_step, save_stride)
 from .status import Status
 
 CANDIDATES = 32
@@ -141,7 +141,8 @@ def _sampler(names, relative, nominal, distribution, friction, q0_spread, slider
                  if slider_force is not None else jnp.zeros(()))
         return {"params": out, "mu": mu, "dq0": dq0, "slider_force": force, "rejected": rejected}
 
-    return jax.jit(jax.vmap(draw, in_axes=(None, 0)))
+    # XLA's quick options: 1.05 -> 0.25 s of compilation, 1.3 -> 5.9 ms a chunk of 1,072 draws (the same draws)
+    return jax.jit(jax.vmap(draw, in_axes=(None, 0)), compiler_options=quick_compiler_options())
 
 
 @dataclass

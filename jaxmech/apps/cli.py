@@ -12,12 +12,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import importlib
 import json
 import math
 import os
 import sys
 import warnings
 from pathlib import Path
+
+from .._background import in_background
 
 EPILOG_UNITS = "Units: SI throughout — angles in rad, times in s, forces in N, torques in N·m, lengths in m, masses in kg."
 GAIN_HELP = {
@@ -602,7 +605,6 @@ def _cmd_simulate(args) -> int:
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
     from ..simulate import MAX_STEPS, check_gains, simulate
-    from .plotting import panel_figure
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
     geo = mech.geometry
@@ -676,6 +678,8 @@ def _cmd_simulate(args) -> int:
     write_json(out / "summary.json", summary)
     panels = ["theta", "tau", "s1", "lam"] + (["xB" if geo.sliders[0] == "B" else "xC"] if geo.sliders else []) + ["f1"]
     lines = {k: v for k, v in (("theta", target), ("lam", args.lambda_d)) if np.ndim(v) == 0}  # scalars: dashed lines
+    from .plotting import panel_figure
+
     panel_figure(out / "response.png", f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, "
                  f"ε = {gains.eps:g}", panels, [(mech.name, traj)], lines)
     m = summary["metrics"]
@@ -757,7 +761,6 @@ def _cmd_montecarlo(args) -> int:
     from ..reference import setpoint
     from ..simulate import check_gains
     from ..status import Status
-    from .plotting import montecarlo_figures
     from .progress import ProgressBar
 
     mech = mechanism(args.mechanism)
@@ -799,6 +802,8 @@ def _cmd_montecarlo(args) -> int:
               **{f"param_{k}": v for k, v in result.params.items()}, **{f"metric_{k}": v for k, v in result.metrics.items()})
     write_json(out / "summary.json", {**result.summary, "failures": result.failures()[:100],
                                       "devices": len(jax.devices()), "processes": jax.process_count()})
+    from .plotting import montecarlo_figures
+
     montecarlo_figures(out, result, geo.q_target[0], mech.name)
     st = s["metrics"]["settling_time_2pct_final"]
     pt = s["metrics"]["peak_torque"]
@@ -869,7 +874,6 @@ def _cmd_tune(args) -> int:
     from ..io import write_json
     from ..mechanisms import mechanism
     from ..reference import setpoint
-    from .plotting import heldout_figure, loss_figure, panel_figure
     from .progress import print_tuning_step
 
     mech = mechanism(args.mechanism)
@@ -926,6 +930,8 @@ def _cmd_tune(args) -> int:
                                             "lambda_d": np.asarray(r.lambda_d).tolist(),
                                             **({"points": np.asarray(r.points).tolist()} if r.kind == "spline" else {})})
         written.append(out / "reference.json")
+    from .plotting import heldout_figure, loss_figure, panel_figure
+
     comparison = _compare(mech, objective, ref, names, bounds, result, spread, args, dt, out) if args.compare and writer else None
     written += [out / "history.json", out / "tuned.png", out / "loss.png"]
     heldout = None
@@ -1070,6 +1076,9 @@ def main(argv=None) -> int:
     try:
         if settings is not None:
             _start_distributed(args, settings)
+        if args.command in ("simulate", "montecarlo", "tune"):  # they draw figures once their runs are done:
+            # matplotlib's import (0.8 s) on a thread, beside their XLA compilation (which releases the GIL)
+            in_background(lambda: importlib.import_module(f"{__package__}.plotting"))
         with _quiet_unless_writer(args.command):
             return COMMANDS[args.command](args)
     except ValueError as exc:
