@@ -394,6 +394,15 @@ Measured 2026-12-23 on the 2-core machine (one-off scripts; ``benchmarks/results
 * ``jaxmech reproduce`` back to back with empty caches: 222 s wall, 383 s CPU before, 161 s and 251 s with these
   options, 178 s and 276 s without the LLVM level; every figure of its report the same."""
 
+QUICK_STEPS = 1_000_000
+"""A single run of at most this many steps (its check at ``dt/4`` counted) is short beside its compilation: the
+``simulate`` and ``animate`` commands compile it with :func:`quick_compiler_options`.  Measured 2026-12-25 (one-off
+script, fresh processes, empty caches, 2 s at the paper's gains and its check at ``dt/4`` sharing the compilation):
+the first run slider-crank (RK4, 1 ms) 3.41 → 2.02 s, toggle (RK4, 0.1 ms) 5.38 → 3.29 s, quick-return
+(``exprb43_sat``, 1 ms) 12.5 → 6.2 s; the compiled runs at ``dt/4`` 0.016 → 0.019 s, 0.177 → 0.216 s (2.2 → 2.7 µs
+a step) and 0.045 → 0.049 s; the final states the same to the bit.  At 0.5 µs more a step, a million steps cost
+0.5 s, less than the compilation saved."""
+
 
 def quick_compiler_options() -> dict | None:
     """:data:`QUICK_COMPILER_OPTIONS` that this XLA knows, on the CPU backend (``None`` on others)."""

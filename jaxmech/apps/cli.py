@@ -604,7 +604,7 @@ def _cmd_simulate(args) -> int:
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
-    from ..simulate import MAX_STEPS, check_gains, simulate
+    from ..simulate import MAX_STEPS, QUICK_STEPS, check_gains, quick_compiler_options, simulate
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
     geo = mech.geometry
@@ -645,10 +645,12 @@ def _cmd_simulate(args) -> int:
     n_steps = round(args.t_final / dt)
     print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps{note}) ...",
           file=sys.stderr)
+    quick = n_steps * (1 + REFINE * bool(args.step_check)) <= QUICK_STEPS  # a run short beside its compilation
     run = lambda h, k: simulate(mech, gains, ref, np.atleast_1d(q0), np.atleast_1d(qd0), args.t_final, h,  # noqa: E731
                                 regressor=args.regressor,
                                 switching=args.switching, integrator=args.integrator, save_every=k, loads=loads,
-                                traced_stride=True)  # the step check's run at dt/4 shares the compilation
+                                traced_stride=True,  # the step check's run at dt/4 shares the compilation
+                                compiler_options=quick_compiler_options() if quick else None)
     tracking = args.reference == "periodic"  # settling and overshoot describe a set-point or a move's end
 
     def figures(tr):
@@ -829,7 +831,7 @@ def _cmd_animate(args) -> int:
     from .. import paper
     from ..mechanisms import mechanism
     from ..reference import setpoint
-    from ..simulate import check_gains, simulate, suggested_dt, suggested_integrator
+    from ..simulate import QUICK_STEPS, check_gains, quick_compiler_options, simulate, suggested_dt, suggested_integrator
     from .animate import animate
 
     out = Path(args.out)
@@ -852,7 +854,8 @@ def _cmd_animate(args) -> int:
     frame_steps = max(1, round(1.0 / (args.fps * dt)))
     t_final = max(1, round(args.t_final / dt) // frame_steps) * frame_steps * dt
     traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps,
-                    integrator=integrator)
+                    integrator=integrator,
+                    compiler_options=quick_compiler_options() if round(t_final / dt) <= QUICK_STEPS else None)
     animate(mech, traj, out, fps=args.fps,
             title=f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, ε = {gains.eps:g}")
     print(f"wrote {out} ({len(traj.t)} frames; {round(t_final / dt)} {integrator} steps of {dt:g} s)")
