@@ -866,6 +866,14 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+QUICK_TUNE_ROLLOUTS = 256
+"""``jaxmech tune`` compiles its training and its converged runs with :func:`jaxmech.quick_compiler_options` where
+its steps times its plants are at most this: then compiling is the larger part of the command.  Measured 2026-12-25
+(fresh processes, empty caches, the slider-crank's defaults, 40 steps): the nominal plant 23.6 → 18.5 s; 16 plants
+(``--robust``, 640 in all) 42.1 → 39.6 s, the first step 2.2× faster, but the cumulative rate at the 40th
+368 → 316 rollouts/s: past about 640 the default's faster program pays for its compilation."""
+
+
 def _cmd_tune(args) -> int:
     import numpy as np
 
@@ -877,6 +885,7 @@ def _cmd_tune(args) -> int:
     from ..io import write_json
     from ..mechanisms import mechanism
     from ..reference import setpoint
+    from ..simulate import quick_compiler_options
     from .progress import print_tuning_step
 
     mech = mechanism(args.mechanism)
@@ -901,11 +910,13 @@ def _cmd_tune(args) -> int:
         _positive(args.torque_limit, "torque-limit")
     dt, save_every, note = _step(args, mech, geo.q0, geo.q_target, paper.SAVE_DT)  # the paper's gains, where tuning starts
     out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
+    n_plants = args.batch if spread is not None else 1
+    quick = quick_compiler_options() if args.steps * n_plants <= QUICK_TUNE_ROLLOUTS else None
     plants = f"{args.batch} plants" if spread is not None else "the nominal plant"
     print(f"tuning {', '.join(names)} of {mech.name} on {plants}, {args.t_final:g} s at dt = {dt:g} s "
           f"({round(args.t_final / dt)} {args.integrator} steps{note}) ...", file=sys.stderr)
     before, before_check = converged_simulation(mech, paper.GAINS, ref, t_final=args.t_final, dt=dt, save_every=save_every,
-                                                integrator=args.integrator)
+                                                integrator=args.integrator, compiler_options=quick)
     limit = args.torque_limit if args.torque_limit is not None else float(metrics.peak_torque(before))
     objective = Objective.preset(args.objective, torque_limit=limit).with_weights(**weights)
     optimizer = lbfgs_optimizer() if args.optimizer == "lbfgs" else default_optimizer(args.lr, args.clip)
@@ -917,12 +928,12 @@ def _cmd_tune(args) -> int:
                   optimizer=optimizer, spread=spread,
                   batch=args.batch, risk=args.risk, cvar_alpha=args.cvar_alpha, mode=args.mode, t_final=args.t_final,
                   dt=dt, out_dir=out, resume=args.resume, sample_clip=args.sample_clip, progress=print_tuning_step,
-                  integrator=args.integrator)
+                  integrator=args.integrator, compiler_options=quick)
     g = result.gains
     gains = g.as_dict()
     # the reported figures at a step where they are converged (the tuned layer may need a finer one than training)
     after, after_check = converged_simulation(mech, g, result.reference, t_final=args.t_final, dt=dt, save_every=save_every,
-                                              integrator=args.integrator)
+                                              integrator=args.integrator, compiler_options=quick)
     written = [out / "gains.json"]
     if writer:
         write_json(out / "gains.json", gains)
