@@ -56,9 +56,17 @@ CHOICES = {
 }
 
 
-@jax.jit
 def _force_error_check(mech, traj, K):
     """Largest deviation of λ − λ_d from (I+K)⁻¹λ_m over the run, λ_m recomputed from U_m (docs/theory.md)."""
+    return _force_error_program()(mech, traj, K)
+
+
+@functools.cache
+def _force_error_program():  # 401 samples, short beside their compilation
+    return jax.jit(_force_error, compiler_options=quick_compiler_options())
+
+
+def _force_error(mech, traj, K):
     def one(q, qd, U, lam_c, lam, lam_d):
         Phi = model_terms(mech, q, qd).Phi_Q
         lam_m = multipliers(mech, q, qd, U - Phi.T @ lam_c)
