@@ -44,7 +44,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import _precision, convergence, distributed
+from . import _precision, convergence, distributed, integrators
 from . import metrics as _metrics
 from .control import Gains
 from .io import config_hash, ensure_writable_dir, write_json, write_npz
@@ -251,6 +251,19 @@ def _chunk_function(geometry, formulation, nominal_items, n_save, integrator, sw
     return jax.jit(batched, compiler_options=options)
 
 
+QUICK_SAMPLE_STEPS = 2_000_000
+"""A study of at most this many sample-steps (an implicit integrator's step counted :data:`IMPLICIT_STEP_COST` times)
+runs for less time than its chunk takes to compile: :func:`monte_carlo` compiles it with
+:func:`jaxmech.quick_compiler_options`.  Measured 2026-12-25 (fresh processes, empty caches, the paper's robustness
+spread, 2 s at ``jaxmech.paper.ROBUST_DT``; single runs on a noisy machine): the slider-crank at 1 ms, 64 draws 10.2 →
+7.4 s, 256 draws 10.9 → 7.7 s, 1,024 draws 11.8 → 10.7 s, 4,096 draws 8.7 → 14.3 s; the toggle at 0.1 ms, 64 draws 26.1
+→ 22.1 s, 256 draws 22.6 → 24.6 s; the same figures.  The quick-return's 32 draws with ``exprb43_sat`` at 1 ms
+(2026-12-23, ``jaxmech reproduce``): 66 → 55 s, its run 2.6 → 9.4 s, past about 80 draws the slower."""
+
+IMPLICIT_STEP_COST = 15
+"""About what one step of an implicit integrator costs in RK4 steps (``docs/integrators.md``: 10–20)."""
+
+
 def monte_carlo(
     mech: Mechanism,
     gains: Gains,
@@ -292,8 +305,9 @@ def monte_carlo(
         step_check: re-run this many of the ok samples (evenly spread over them) at ``dt / 4`` and
             compare their figures (:mod:`jaxmech.convergence`); the verdict is ``summary["step_check"]``
             (0: no check).
-        compiler_options: XLA options for the chunk's compilation, on top of :func:`jaxmech.batch_compiler_options`
-            (e.g. :func:`jaxmech.quick_compiler_options` for a small study, short beside its compilation).
+        compiler_options: XLA options for the chunk's compilation, on top of :func:`jaxmech.batch_compiler_options`;
+            ``None``: :func:`jaxmech.quick_compiler_options` for a study short beside its compilation (at most
+            :data:`QUICK_SAMPLE_STEPS`), none for a longer one; ``{}``: none.
 
     Returns:
         :class:`MonteCarloResult` (``.summary`` holds the statistics, the step ``dt`` and the ``integrator`` run).
@@ -311,6 +325,9 @@ def monte_carlo(
         raise ValueError(f"step_check={step_check!r} must be a non-negative integer (samples re-run at dt/4)")
     check_horizon(t_final, dt)
     n_steps = round(t_final / dt)
+    if compiler_options is None:
+        work = n * n_steps * (IMPLICIT_STEP_COST if integrator in integrators.IMPLICIT else 1)
+        compiler_options = quick_compiler_options() if work <= QUICK_SAMPLE_STEPS else {}
     save_every = save_stride(t_final, dt, save_dt)
     n_saved = n_steps // save_every + 1
     envelope_stride = max(1, (n_saved - 1) // (ENVELOPE_POINTS - 1))

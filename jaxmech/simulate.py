@@ -379,7 +379,7 @@ QUICK_COMPILER_OPTIONS = {
 passes that dominate the compilation of the nested loops of :func:`jaxmech.integrators.exprb43_sat` (its edge
 search inside the time loop), LLVM without its optimisations and the elemental emitters (the options the test suite
 compiles with, ``tests/conftest.py``).  ``jaxmech reproduce`` compiles its cases, its robustness studies of at most
-:data:`jaxmech.apps.reproduce.QUICK_DRAWS` draws and its short tuning runs with them.
+64 draws (:data:`jaxmech.montecarlo.QUICK_SAMPLE_STEPS`) and its short tuning runs with them.
 
 Measured 2026-12-23 on the 2-core machine (one-off scripts; ``benchmarks/results/2026-12-23-quick-compile/``):
 

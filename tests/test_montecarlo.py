@@ -70,12 +70,41 @@ def test_same_samples_on_two_devices(tmp_path):
 
 
 def test_compiler_options_give_the_same_study():
-    """A study compiled with :func:`jaxmech.quick_compiler_options` (reproduce's small studies): the same samples."""
-    plain = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, **KW)
+    """A study compiled with :func:`jaxmech.quick_compiler_options` (a small study's default): the same samples."""
+    plain = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, compiler_options={}, **KW)
     quick = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 12, seed=3, chunk_size=12, compiler_options=jm.quick_compiler_options(),
                            **KW)
     _same(plain, quick)
     assert quick.ok.all()
+
+
+def test_a_study_short_beside_its_compilation_takes_the_quick_options(monkeypatch):
+    """At most QUICK_SAMPLE_STEPS sample-steps (an implicit step counted IMPLICIT_STEP_COST times): the quick
+    options on top of the batch's; beyond, or given ``{}``, the batch's alone (the chunk is not compiled here)."""
+    import importlib
+
+    from jaxmech.simulate import option_items
+
+    montecarlo = importlib.import_module("jaxmech.montecarlo")
+    chosen = []
+
+    class Chosen(Exception):
+        pass
+
+    def chunk_function(*args):
+        chosen.append(args[-1])
+        raise Chosen
+
+    monkeypatch.setattr(montecarlo, "_chunk_function", chunk_function)
+    steps = round(KW["t_final"] / KW["dt"])
+    most = montecarlo.QUICK_SAMPLE_STEPS // steps
+    implicit = montecarlo.QUICK_SAMPLE_STEPS // (steps * montecarlo.IMPLICIT_STEP_COST)
+    for n, kw in ((most, {}), (most + 1, {}), (12, dict(compiler_options={})), (implicit, dict(integrator="ros2")),
+                  (implicit + 1, dict(integrator="ros2"))):
+        with pytest.raises(Chosen):
+            jm.monte_carlo(MECH, GAINS, REF, SPREAD, n, **{**KW, **kw})
+    quick = option_items(jm.quick_compiler_options())
+    assert quick and chosen == [quick, (), (), quick, ()]
 
 
 def test_failures_are_isolated_and_reported():

@@ -265,11 +265,10 @@ def _nan_for_none(stats: dict) -> dict:
     return {k: (float("nan") if v is None else v) for k, v in stats.items()}
 
 
-QUICK_DRAWS = 64
-"""Robustness studies of at most this many draws, tunings of at most :data:`QUICK_TUNE_STEPS` steps and every case are
-compiled with :func:`jaxmech.quick_compiler_options`: they run for less time than they compile (measured:
-:data:`jaxmech.simulate.QUICK_COMPILER_OPTIONS`)."""
 QUICK_TUNE_STEPS = 16
+"""Tunings of at most this many steps and every case are compiled with :func:`jaxmech.quick_compiler_options`: they
+run for less time than they compile (measured: :data:`jaxmech.simulate.QUICK_COMPILER_OPTIONS`); the robustness
+studies as :func:`jaxmech.monte_carlo` chooses (:data:`jaxmech.montecarlo.QUICK_SAMPLE_STEPS`)."""
 
 
 def _quick(short: bool) -> dict | None:
@@ -299,8 +298,7 @@ def _robust_study(name: str, gains: Gains, draws: int, dt: float | None = None, 
     dt = paper.ROBUST_DT[name] if dt is None else dt
     for level in range(3):
         res = monte_carlo(mech, gains, reference, paper.robustness_spread(mech), draws, seed=0,
-                          t_final=T_FINAL, dt=dt, save_dt=SAVE_DT, integrator=paper.ROBUST_INTEGRATOR[name],
-                          compiler_options=_quick(draws <= QUICK_DRAWS))
+                          t_final=T_FINAL, dt=dt, save_dt=SAVE_DT, integrator=paper.ROBUST_INTEGRATOR[name])
         if res.summary["step_check"]["converged"] or level == 2:
             return res, dt
         if progress is not None:
