@@ -378,8 +378,8 @@ QUICK_COMPILER_OPTIONS = {
 """XLA:CPU options for a program that runs for less time than it takes to compile: without the two while-loop
 passes that dominate the compilation of the nested loops of :func:`jaxmech.integrators.exprb43_sat` (its edge
 search inside the time loop), LLVM without its optimisations and the elemental emitters (the options the test suite
-compiles with, ``tests/conftest.py``).  ``jaxmech reproduce`` compiles its cases, its robustness studies of at most
-64 draws (:data:`jaxmech.montecarlo.QUICK_SAMPLE_STEPS`) and its short tuning runs with them.
+compiles with, ``tests/conftest.py``).  ``jaxmech reproduce`` compiles its cases and its short tuning runs with them,
+:func:`jaxmech.monte_carlo` its short studies (:data:`jaxmech.montecarlo.QUICK_SAMPLE_STEPS`).
 
 Measured 2026-12-23 on the 2-core machine (one-off scripts; ``benchmarks/results/2026-12-23-quick-compile/``):
 
