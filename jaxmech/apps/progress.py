@@ -13,17 +13,27 @@ def _rate(per_s: float) -> str:
 
 
 class ProgressBar:
-    """``progress(done, total)`` callback drawing ``[####....] done/total things, rate/s, ETA`` on stderr."""
+    """``progress(done, total)`` callback drawing ``[####....] done/total things, rate/s, ETA`` on stderr.
 
-    def __init__(self, unit: str, stream=None, width: int = 30):
-        self.unit, self.stream, self.width = unit, stream or sys.stderr, width
-        self.start = time.perf_counter()
+    The rate and the ETA are those since the first report: what comes before it (the first chunk's compilation,
+    chunks read back on a resume) says nothing about the rest (``montecarlo --n 10000`` had shown ``ETA 75 s`` after
+    its first chunk and finished 9 s later).  Until a second report, the rate is the whole elapsed time's and the ETA
+    ``?``."""
+
+    def __init__(self, unit: str, stream=None, width: int = 30, clock=time.perf_counter):
+        self.unit, self.stream, self.width, self.clock = unit, stream or sys.stderr, width, clock
+        self.start, self.first = clock(), None
 
     def __call__(self, done: int, total: int) -> None:
-        rate = done / max(time.perf_counter() - self.start, 1e-9)
+        now = self.clock()
+        if self.first is None:
+            self.first = (now, done)
+            rate, eta = done / max(now - self.start, 1e-9), math.inf
+        else:
+            rate = (done - self.first[1]) / max(now - self.first[0], 1e-9)
+            eta = (total - done) / rate if rate > 0 else math.inf
         filled = int(self.width * done / max(total, 1))
-        eta = (total - done) / rate if rate > 0 else math.inf
-        eta_s = f"{eta:.0f} s" if math.isfinite(eta) else "?"
+        eta_s = "0 s" if done >= total else f"{eta:.0f} s" if math.isfinite(eta) else "?"
         self.stream.write(f"\r[{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} {self.unit}, "
                           f"{_rate(rate)} {self.unit}/s, ETA {eta_s}  ")
         if done >= total:
