@@ -304,7 +304,8 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
 
     ``progress`` is called with each step's history record (``step``, ``loss``, ``grad_norm``,
     ``rollouts``, ``rollouts_per_s``, ``gains``, ``dropped``, ``fell``, ``fell_fraction``); the CLI
-    prints it as a line.
+    prints it as a line.  ``rollouts_per_s``: the first step's (its compilation included), then the rate since the
+    first step's end (a cumulative rate from the start had shown 11.7 and, 40 steps later, 368 rollouts/s).
 
     ``names`` are gains of :class:`jaxmech.Gains` and optionally ``move_time`` (start value
     ``move_time``, default :data:`tuning.params.MOVE_TIME_INIT`), which turns the set-point
@@ -415,7 +416,9 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
     # forward mode: n jvps, each a rollout and its tangent; reverse mode counted as 3 rollouts (its measured cost
     # is higher: benchmarks/run.py's gradient rows)
     rollouts_per_step = batch_size * (2 * gainparams.total_size(names) if mode == "forward" else 3)
-    t0, rollouts0 = time.perf_counter(), (history[-1]["rollouts"] if history else 0)
+    # the progress line's rate: the first step's (its compilation included), then that of the steps after it
+    since = (time.perf_counter(), history[-1]["rollouts"] if history else 0)
+    first_reported = False
     step = start
     try:
         while step < steps:
@@ -452,7 +455,10 @@ def tune(mech, objective: Objective, reference, *, names=("Lambda", "K", "eps"),
             z, state = new_z, new_state
             step += 1
             if progress is not None:
-                rate = (history[-1]["rollouts"] - rollouts0) / (time.perf_counter() - t0)
+                now = time.perf_counter()
+                rate = (history[-1]["rollouts"] - since[1]) / max(now - since[0], 1e-9)
+                if not first_reported:
+                    since, first_reported = (now, history[-1]["rollouts"]), True
                 progress({**history[-1], "steps": steps, "rollouts_per_s": rate})
             if ck_path is not None and (step % checkpoint_every == 0 or step == steps) and distributed.is_writer():
                 _save(ck_path, z, state, step, history, config)
