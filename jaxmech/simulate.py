@@ -612,8 +612,7 @@ def simulate(
             mechanism cannot assemble (checked only for concrete, non-traced inputs).
     """
     for value, names, what in ((regressor, REGRESSORS, "regressor"), (switching, SWITCHING, "switching"),
-                               (integrator or "auto", (*INTEGRATORS, "auto"), "integrator"),
-                               (reference.kind, KINDS, "reference kind")):
+                               (reference.kind, KINDS, "reference kind")):  # the integrator: resolved_step
         if value not in names:
             raise ValueError(unknown_name(what, value, names))
     if controller is not None and controller.geometry is not plant.geometry:

@@ -441,18 +441,16 @@ def _step(args, mech, q_start, q_end, save_dt=None, **closed_loop):
 
     No ``--dt``: :func:`jaxmech.suggested_dt` for the closed loop (``closed_loop``: its gains, reference,
     loads, switching, regressor), which accounts for the boundary layer's rate."""
-    from ..simulate import MAX_STEPS, STIFF_DT, check_horizon, save_stride, suggested_dt, suggested_integrator
+    from ..simulate import MAX_STEPS, STIFF_DT, check_horizon, resolved_step, save_stride
 
     t_final = _positive(args.t_final, "t-final")
-    note = ""
-    if args.integrator == "auto":
-        reverse = getattr(args, "mode", None) == "reverse"
-        args.integrator = "rk4" if reverse else suggested_integrator(mech, q_start, q_end, t_final=t_final, **closed_loop)
-        note = "" if args.integrator == "rk4" else f"; auto: rk4 would need a step below {STIFF_DT:g} s"
-    integrator, dt = args.integrator, args.dt
-    suggested = dt is None
-    if suggested:
-        dt = suggested_dt(mech, q_start, q_end, integrator, t_final=t_final, **closed_loop)
+    auto = args.integrator == "auto"
+    if auto and getattr(args, "mode", None) == "reverse":
+        args.integrator = "rk4"
+    suggested = args.dt is None
+    integrator, dt = resolved_step(mech, q_start, q_end, args.integrator, args.dt, t_final=t_final, **closed_loop)
+    args.integrator = integrator
+    note = f"; auto: rk4 would need a step below {STIFF_DT:g} s" if auto and integrator != "rk4" else ""
     _positive(dt, "dt")
     save_every = 1 if save_dt is None else save_stride(t_final, dt, _positive(save_dt, "save-dt"))
     try:
