@@ -107,6 +107,62 @@ def count_rhs(name: str, derivation: str = "lean") -> dict:
     return {**counts, "model_total": rhs_operations(mech, derivation, native=True)["per_sample"]["total"]}
 
 
+def loop_bodies(hlo_text: str, batch: int) -> list[dict]:
+    """Each ``while`` loop body of an optimised HLO module: its kernels (``fusions``) and :func:`count_hlo` of the
+    fused computations they call (one iteration; per sample where a shape carries the batch), largest first."""
+    computations, name = {}, None
+    for line in hlo_text.splitlines():
+        if line and not line.startswith(" ") and "{" in line:
+            name = line.split()[1] if line.startswith("ENTRY") else line.split()[0]
+            computations[name] = []
+        elif name is not None and line.startswith(" "):
+            computations[name].append(line)
+    bodies = []
+    for lines in computations.values():
+        for line in lines:
+            body = re.search(r" while\(.*body=(%[\w.\-]+)", line)
+            if not body:
+                continue
+            called = [re.search(r"calls=(%[\w.\-]+)", x).group(1) for x in computations.get(body.group(1), [])
+                      if " fusion(" in x]
+            text = "\n".join(f"{c} {{\n" + "\n".join(computations[c]) + "\n}" for c in called)
+            bodies.append({"fusions": len(called), **count_hlo(text, batch)["per_sample"]})
+    return sorted(bodies, key=lambda b: -b["total"])
+
+
+def three_gain_loss(batch: int, steps: int, masses=None):
+    """``(loss(x, checkpoint=False), x0)``: the benchmarks' 3-gain loss (``x = (Λ, K, ε)``, the paper's gains at
+    ``x0``) over ``batch`` slider-crank plants whose ``m2`` is ``masses`` (default: 0.8–1.2× the nominal), ``steps``
+    steps of 1 ms, the controller on the nominal model: the ITAE-like tracking error plus a force-error term."""
+    import jaxmech as jm
+    from jaxmech import paper
+
+    mech = jm.mechanism("slider_crank")
+    masses = jnp.linspace(0.8, 1.2, batch) * mech.params["m2"] if masses is None else masses
+    ref, target, dt = paper.reference(mech), mech.geometry.q_target[0], 1e-3
+
+    def loss(x, checkpoint=False):
+        gains = jm.Gains(Lambda=x[0], K=x[1], eps=x[2])
+
+        def one(m2):
+            tr = jm.simulate(mech.with_params(m2=m2), gains, ref, mech.geometry.q0, [0.0], steps * dt, dt, save_every=10,
+                             controller=mech, checkpoint=checkpoint)
+            return jnp.mean(tr.t * (tr.q[:, 0] - target) ** 2) + 1e-3 * jnp.mean((tr.lam - tr.lam_d) ** 2)
+
+        return jnp.mean(jax.vmap(one)(masses))
+
+    return loss, jnp.array([paper.GAINS.Lambda, paper.GAINS.K, paper.GAINS.eps])
+
+
+def gradient_loop(batch: int = 16, steps: int = 100) -> dict:
+    """Kernels and per-sample operations of one step of the slider-crank's rollout loop, forward and in the
+    checkpointed reverse pass, for the gradient of :func:`three_gain_loss` (``benchmarks/run.py``'s ``gradient`` row):
+    what a reverse-mode step executes beside a forward one (the reverse pass recomputes the step, then transposes it)."""
+    loss, x = three_gain_loss(batch, steps)
+    programs = {"forward": jax.jit(loss), "reverse": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))}
+    return {k: loop_bodies(f.lower(x).compile().as_text(), batch)[0] for k, f in programs.items()}
+
+
 def table(names=("slider_crank", "quick_return", "toggle", "four_bar", "five_bar"), derivations=("array", "lean"),
           variants=(False, True)) -> list[dict]:
     """One row per mechanism, derivation and trigonometry variant: per-sample operations of a right-hand side."""
@@ -131,6 +187,12 @@ def main(argv=None):
     ap.add_argument("--lean-only", action="store_true", help="only the lean derivation (faster)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
+    loop = gradient_loop()
+    for k, b in loop.items():
+        print(f"slider-crank rollout step, 3-gain gradient's {k:7s} loop: {b['fusions']:4d} kernels, {b['total']:6d} "
+              "operations per sample")
+    print(f"the reverse step executes {loop['reverse']['total'] / loop['forward']['total']:.1f}x the forward step's "
+          "operations")
     rows = table(derivations=("lean",) if args.lean_only else ("array", "lean"))
     print(f"{'mechanism':13s} {'derivation':10s} {'trig':10s} {'arith':>6s} {'transc':>6s} {'logic':>6s} {'total':>6s} "
           f"{'div':>4s} {'sqrt':>4s} {'shared':>6s}")
@@ -139,7 +201,7 @@ def main(argv=None):
               f"{r['logic']:6d} {r['total']:6d} {r['divide']:4d} {r['sqrt']:4d} {r['batch_independent']:6d}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "opcount.json").write_text(json.dumps({"jax": jax.__version__, "rows": rows}, indent=1))
+    (out / "opcount.json").write_text(json.dumps({"jax": jax.__version__, "rows": rows, "gradient_loop": loop}, indent=1))
     print(f"wrote {out / 'opcount.json'}")
 
 

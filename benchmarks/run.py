@@ -278,6 +278,13 @@ def opcount(args, rows, goals):
               flush=True)
         if name == "slider_crank":
             goals.check("scalar operations per slider-crank right-hand side", counts["total"], 150, at_most=True, unit="")
+    loop = oc.gradient_loop()  # what the reverse-mode gradient row's ratio comes from
+    for k, counts in loop.items():
+        rows.append({"bench": "opcount", "mechanism": f"slider_crank rollout step, {k} loop of a 3-gain gradient",
+                     **counts})
+    print(f"opcount slider_crank rollout step: forward {loop['forward']['total']} operations in "
+          f"{loop['forward']['fusions']} kernels, checkpointed reverse {loop['reverse']['total']} in "
+          f"{loop['reverse']['fusions']} ({loop['reverse']['total'] / loop['forward']['total']:.1f}x)", flush=True)
 
 
 def stiff(args, rows, goals):
@@ -317,23 +324,10 @@ def stiff(args, rows, goals):
 
 def gradient(args, rows, goals):
     """One gradient of a 3-gain loss (Λ, K, ε) over a batch of plants, relative to one forward rollout."""
-    B, steps, dt = (8 if args.quick else 256), (100 if args.quick else 500), 1e-3
-    mech = jm.mechanism("slider_crank")
-    masses = jnp.asarray(spread_masses(mech, B))
-    ref = paper.reference(mech)
-    target = mech.geometry.q_target[0]
+    import opcount as oc
 
-    def loss(x, checkpoint=False):
-        gains = jm.Gains(Lambda=x[0], K=x[1], eps=x[2])
-
-        def one(m2):
-            tr = jm.simulate(mech.with_params(m2=m2), gains, ref, mech.geometry.q0, [0.0], steps * dt, dt, save_every=10,
-                             controller=mech, checkpoint=checkpoint)
-            return jnp.mean(tr.t * (tr.q[:, 0] - target) ** 2) + 1e-3 * jnp.mean((tr.lam - tr.lam_d) ** 2)
-
-        return jnp.mean(jax.vmap(one)(masses))
-
-    x = jnp.array([paper.GAINS.Lambda, paper.GAINS.K, paper.GAINS.eps])
+    B, steps = (8 if args.quick else 256), (100 if args.quick else 500)
+    loss, x = oc.three_gain_loss(B, steps, jnp.asarray(spread_masses(jm.mechanism("slider_crank"), B)))
     by_directions = jacobian_by_directions(lambda x: (lambda v: (v, None))(loss(x)))
     variants = {"forward": jax.jit(loss), "forward mode (jacfwd)": jax.jit(jax.jacfwd(loss)),
                 "forward mode (a jvp per gain)": jax.jit(lambda x: by_directions(x)[0]),
@@ -530,7 +524,8 @@ def _describe(r) -> tuple[str, str, str]:
     if b in ("single", "horizon"):
         return r.get("variant", f"{r['steps']} steps, B=1"), f"{r['median_s'] * 1e3:.2f} ms", f"{r['us_per_step']:.2f} µs/step"
     if b == "opcount":
-        return r["mechanism"], "", f"{r['total']} operations per right-hand side"
+        what = "per sample and step" if "rollout step" in r["mechanism"] else "per right-hand side"
+        return r["mechanism"], "", f"{r['total']} operations {what}"
     if b == "stiff":
         return f"{r['mechanism']} {r['integrator']} at 1 ms", "", f"{r['max_abs_theta_err_vs_rk4_reference']:.1e} rad ({r['status']})"
     if b == "gradient":

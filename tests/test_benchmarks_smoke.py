@@ -24,3 +24,20 @@ def test_quick_benchmark_output_format(tmp_path):
             assert r["min_s"] <= r["median_s"] <= r["max_s"]
     table = (tmp_path / "latest.md").read_text()
     assert table.startswith("# jaxmech benchmarks (quick") and "| section | configuration | median |" in table and "| goal | measured |" in table
+
+
+def test_loop_bodies_count_one_iteration_per_sample():
+    """benchmarks/opcount.py's loop count (the reverse-mode step's cost in its gradient row) on a loop whose body is
+    known: y ← 3y + sin y over 64 samples is two arithmetic operations and one transcendental per sample."""
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import opcount
+
+    loop = jax.jit(lambda x: jax.lax.fori_loop(0, 10, lambda i, y: y * 3.0 + jnp.sin(y), x))
+    (body,) = opcount.loop_bodies(loop.lower(jnp.ones(64)).compile().as_text(), 64)
+    assert (body["arithmetic"], body["transcendental"], body["total"]) == (2, 1, 3) and body["fusions"] >= 1
+    nested = jax.jit(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: jax.lax.fori_loop(0, 5, lambda j, z: jnp.sin(z * z), y), x))
+    bodies = opcount.loop_bodies(nested.lower(jnp.ones(64)).compile().as_text(), 64)
+    assert len(bodies) == 2 and bodies[0]["total"] == 2  # both loops found; the inner body's z·z and sin, once each
