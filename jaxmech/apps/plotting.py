@@ -80,9 +80,8 @@ def montecarlo_figures(out, result, reference_theta: float, title: str) -> list[
     ok = result.ok
     t = result.t_envelope
     fig, ax = plt.subplots(figsize=(7, 4))
-    th = result.theta[ok]
-    if th.size:
-        p5, p50, p95 = (np.percentile(th, p, axis=0) for p in (5, 50, 95))
+    if ok.any():
+        p5, p50, p95 = (np.asarray(result.summary["envelope_percentiles"]["theta"][p]) for p in (5, 50, 95))
         ax.fill_between(t, p5, p95, alpha=0.3, label="p5–p95")
         ax.plot(t, p50, lw=1.6, label="median")
     ax.axhline(reference_theta, color="k", ls="--", lw=0.8, label="θ_d")
