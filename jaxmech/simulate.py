@@ -404,6 +404,12 @@ a step) and 0.045 → 0.049 s; the final states the same to the bit.  At 0.5 µs
 0.5 s, less than the compilation saved."""
 
 
+def short_run_compiler_options(steps: int) -> dict | None:
+    """:func:`quick_compiler_options` for a run of at most :data:`QUICK_STEPS` steps (everything it compiles for, a
+    check at ``dt/4`` included), else ``None`` (XLA's defaults): what the ``simulate`` and ``animate`` commands pass."""
+    return quick_compiler_options() if steps <= QUICK_STEPS else None
+
+
 def quick_compiler_options() -> dict | None:
     """:data:`QUICK_COMPILER_OPTIONS` that this XLA knows, on the CPU backend (``None`` on others)."""
     if jax.default_backend() != "cpu":

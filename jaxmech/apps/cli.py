@@ -602,7 +602,7 @@ def _cmd_simulate(args) -> int:
     from ..loads import Loads
     from ..mechanisms import mechanism
     from ..reference import periodic, quintic, setpoint
-    from ..simulate import MAX_STEPS, QUICK_STEPS, check_gains, quick_compiler_options, simulate
+    from ..simulate import MAX_STEPS, check_gains, short_run_compiler_options, simulate
 
     mech = mechanism(args.mechanism, args.formulation, **dict(args.param))
     geo = mech.geometry
@@ -643,12 +643,12 @@ def _cmd_simulate(args) -> int:
     n_steps = round(args.t_final / dt)
     print(f"simulating {mech.name} for {args.t_final:g} s at dt = {dt:g} s ({n_steps} {args.integrator} steps{note}) ...",
           file=sys.stderr)
-    quick = n_steps * (1 + REFINE * bool(args.step_check)) <= QUICK_STEPS  # a run short beside its compilation
+    options = short_run_compiler_options(n_steps * (1 + REFINE * bool(args.step_check)))  # its check's run counted
     run = lambda h, k: simulate(mech, gains, ref, np.atleast_1d(q0), np.atleast_1d(qd0), args.t_final, h,  # noqa: E731
                                 regressor=args.regressor,
                                 switching=args.switching, integrator=args.integrator, save_every=k, loads=loads,
                                 traced_stride=True,  # the step check's run at dt/4 shares the compilation
-                                compiler_options=quick_compiler_options() if quick else None)
+                                compiler_options=options)
     tracking = args.reference == "periodic"  # settling and overshoot describe a set-point or a move's end
 
     def figures(tr):
@@ -829,7 +829,7 @@ def _cmd_animate(args) -> int:
     from .. import paper
     from ..mechanisms import mechanism
     from ..reference import setpoint
-    from ..simulate import QUICK_STEPS, check_gains, quick_compiler_options, simulate, suggested_dt, suggested_integrator
+    from ..simulate import check_gains, short_run_compiler_options, simulate, suggested_dt, suggested_integrator
     from .animate import animate
 
     out = Path(args.out)
@@ -853,7 +853,7 @@ def _cmd_animate(args) -> int:
     t_final = max(1, round(args.t_final / dt) // frame_steps) * frame_steps * dt
     traj = simulate(mech, gains, setpoint(target, paper.LAMBDA_D), t_final=t_final, dt=dt, save_every=frame_steps,
                     integrator=integrator,
-                    compiler_options=quick_compiler_options() if round(t_final / dt) <= QUICK_STEPS else None)
+                    compiler_options=short_run_compiler_options(round(t_final / dt)))
     animate(mech, traj, out, fps=args.fps,
             title=f"{mech.name}: Λ = {_gain_text(gains.Lambda)}, K = {_gain_text(gains.K)}, ε = {gains.eps:g}")
     print(f"wrote {out} ({len(traj.t)} frames; {round(t_final / dt)} {integrator} steps of {dt:g} s)")
