@@ -145,8 +145,8 @@ def three_gain_loss(batch: int, steps: int, masses=None):
         gains = jm.Gains(Lambda=x[0], K=x[1], eps=x[2])
 
         def one(m2):
-            tr = jm.simulate(mech.with_params(m2=m2), gains, ref, mech.geometry.q0, [0.0], steps * dt, dt, save_every=10,
-                             controller=mech, checkpoint=checkpoint)
+            tr = jm.simulate(mech.with_params(m2=m2), gains, ref, mech.geometry.q0, [0.0], steps * dt, dt,
+                             save_every=10, controller=mech, checkpoint=checkpoint)
             return jnp.mean(tr.t * (tr.q[:, 0] - target) ** 2) + 1e-3 * jnp.mean((tr.lam - tr.lam_d) ** 2)
 
         return jnp.mean(jax.vmap(one)(masses))
@@ -156,8 +156,9 @@ def three_gain_loss(batch: int, steps: int, masses=None):
 
 def gradient_loop(batch: int = 16, steps: int = 100) -> dict:
     """Kernels and per-sample operations of one step of the slider-crank's rollout loop, forward and in the
-    checkpointed reverse pass, for the gradient of :func:`three_gain_loss` (``benchmarks/run.py``'s ``gradient`` row):
-    what a reverse-mode step executes beside a forward one (the reverse pass recomputes the step, then transposes it)."""
+    checkpointed reverse pass, for the gradient of :func:`three_gain_loss` (``benchmarks/run.py``'s ``gradient``
+    row): what a reverse-mode step executes beside a forward one (the reverse pass recomputes the step, then
+    transposes it)."""
     loss, x = three_gain_loss(batch, steps)
     programs = {"forward": jax.jit(loss), "reverse": jax.jit(jax.grad(lambda x: loss(x, checkpoint=True)))}
     return {k: loop_bodies(f.lower(x).compile().as_text(), batch)[0] for k, f in programs.items()}
@@ -201,7 +202,8 @@ def main(argv=None):
               f"{r['logic']:6d} {r['total']:6d} {r['divide']:4d} {r['sqrt']:4d} {r['batch_independent']:6d}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "opcount.json").write_text(json.dumps({"jax": jax.__version__, "rows": rows, "gradient_loop": loop}, indent=1))
+    record = {"jax": jax.__version__, "rows": rows, "gradient_loop": loop}
+    (out / "opcount.json").write_text(json.dumps(record, indent=1))
     print(f"wrote {out / 'opcount.json'}")
 
 

@@ -204,7 +204,7 @@ def summarize(result: MonteCarloResult) -> dict:
     envelopes = {}
     for name, arr in (("theta", result.theta), ("tau", result.tau), ("lam", result.lam)):
         good = arr[ok]
-        # the three from one partial sort of each column (10,000 samples at 201 points: 0.3-0.5 -> 0.2 s for the three signals)
+        # the three from one partial sort of each column (10,000 samples at 201 points: 0.3-0.5 -> 0.2 s)
         levels = np.percentile(good, PERCENTILES, axis=0) if good.size else [[]] * len(PERCENTILES)
         envelopes[name] = {p: np.asarray(level).tolist() for p, level in zip(PERCENTILES, levels)}
     return {

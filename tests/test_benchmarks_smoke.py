@@ -38,6 +38,7 @@ def test_loop_bodies_count_one_iteration_per_sample():
     loop = jax.jit(lambda x: jax.lax.fori_loop(0, 10, lambda i, y: y * 3.0 + jnp.sin(y), x))
     (body,) = opcount.loop_bodies(loop.lower(jnp.ones(64)).compile().as_text(), 64)
     assert (body["arithmetic"], body["transcendental"], body["total"]) == (2, 1, 3) and body["fusions"] >= 1
-    nested = jax.jit(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: jax.lax.fori_loop(0, 5, lambda j, z: jnp.sin(z * z), y), x))
+    inner = lambda y: jax.lax.fori_loop(0, 5, lambda j, z: jnp.sin(z * z), y)  # noqa: E731
+    nested = jax.jit(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: inner(y), x))
     bodies = opcount.loop_bodies(nested.lower(jnp.ones(64)).compile().as_text(), 64)
     assert len(bodies) == 2 and bodies[0]["total"] == 2  # both loops found; the inner body's z·z and sin, once each
