@@ -307,7 +307,10 @@ def monte_carlo(
             multiple of the device count.
         out_dir: where finished chunks are saved; a rerun with the same configuration
             resumes from them (a folder from another study is refused).
-        progress: called as ``progress(done, n)`` after each chunk (the CLI draws a bar from it).
+        progress: called as ``progress(done, n)`` after each chunk computed, ``done`` the samples finished so far
+            (chunks read back on a resume included; once at the end if every chunk was read back).  The CLI draws a
+            bar from it, whose rate is that since its first report: the chunks read back and the first chunk's
+            compilation are left out of it.
         step_check: re-run this many of the ok samples (evenly spread over them) at ``dt / 4`` and
             compare their figures (:mod:`jaxmech.convergence`); the verdict is ``summary["step_check"]``
             (0: no check).
@@ -371,6 +374,7 @@ def monte_carlo(
     done = _finished_chunks(chunk_dir, len(starts))
     pieces = _load_finished(chunk_dir, done)
     seconds = []  # wall time of each chunk computed here: the first includes the compilation
+    finished = sum(p["index"].size for p in pieces.values())  # chunks read back count from the first report on
     for c, lo in enumerate(starts):
         hi = min(n, lo + chunk_size)
         if c not in pieces:
@@ -395,8 +399,11 @@ def monte_carlo(
             if chunk_dir is not None and distributed.is_writer():  # one writer on a multi-process run
                 write_npz(chunk_dir / f"chunk_{c:05d}.npz", **piece)
             pieces[c] = piece
-        if progress is not None:
-            progress(hi, n)
+            finished += hi - lo
+            if progress is not None:
+                progress(finished, n)
+    if progress is not None and not seconds:  # every chunk read back: one report that all are done
+        progress(n, n)
     pieces = [pieces[c] for c in range(len(starts))]
     merged = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
     t_all = np.arange(n_saved) * save_every * dt

@@ -179,8 +179,16 @@ def test_resume_after_interruption(tmp_path):
         old = {k: data[k] for k in data.files if k != "safe_dt"}
     np.savez(chunks[2], **old)
     kept = chunks[0].stat().st_mtime_ns
-    resumed = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, **KW)
+    reports = []
+    resumed = jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out,
+                             progress=lambda done, total: reports.append((done, total)), **KW)
     _same(full, resumed)
+    # after each chunk computed, the chunks read back counted in: a rate measured between reports is one of computing
+    assert reports == [(15, 18), (18, 18)]
+    reports.clear()
+    jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, progress=lambda *r: reports.append(r),
+                   **KW)
+    assert reports == [(18, 18)]  # every chunk read back: one report
     assert chunks[0].stat().st_mtime_ns == kept  # finished chunks were read, not recomputed
     with pytest.raises(ValueError, match="holds a different study"):
         jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=2, chunk_size=5, out_dir=out, **KW)
