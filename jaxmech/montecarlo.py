@@ -319,7 +319,8 @@ def monte_carlo(
             :data:`QUICK_SAMPLE_STEPS`), none for a longer one; ``{}``: none.
 
     Returns:
-        :class:`MonteCarloResult` (``.summary`` holds the statistics, the step ``dt`` and the ``integrator`` run).
+        :class:`MonteCarloResult` (``.summary`` holds the statistics, the step ``dt`` and the ``integrator`` run, and
+        ``read_back``: how many of the samples were read back from ``out_dir``'s chunks rather than computed).
     """
     if not (isinstance(n, (int, np.integer)) and n > 0):
         raise ValueError(f"n={n} must be a positive integer")
@@ -374,7 +375,7 @@ def monte_carlo(
     done = _finished_chunks(chunk_dir, len(starts))
     pieces = _load_finished(chunk_dir, done)
     seconds = []  # wall time of each chunk computed here: the first includes the compilation
-    finished = sum(p["index"].size for p in pieces.values())  # chunks read back count from the first report on
+    read_back = finished = sum(p["index"].size for p in pieces.values())  # counted from the first report on
     for c, lo in enumerate(starts):
         hi = min(n, lo + chunk_size)
         if c not in pieces:
@@ -414,7 +415,7 @@ def monte_carlo(
         t_status=merged["t_status"], safe_dt=merged["safe_dt"], rejected=merged["rejected"],
         t_envelope=t_all[::envelope_stride],
         theta=merged["theta"], tau=merged["tau"], lam=merged["lam"])
-    result.summary = {**summarize(result), "dt": dt, "integrator": integrator}
+    result.summary = {**summarize(result), "dt": dt, "integrator": integrator, "read_back": int(read_back)}
     if step_check and n_steps * convergence.REFINE > MAX_STEPS:
         result.summary["step_check"] = convergence.StepConvergence(dt, dt / convergence.REFINE, {}, {},
                                                                    (convergence.TOO_LONG,)).as_dict()

@@ -185,6 +185,7 @@ def test_resume_after_interruption(tmp_path):
     _same(full, resumed)
     # after each chunk computed, the chunks read back counted in: a rate measured between reports is one of computing
     assert reports == [(15, 18), (18, 18)]
+    assert (full.summary["read_back"], resumed.summary["read_back"]) == (0, 10)
     reports.clear()
     jm.monte_carlo(MECH, GAINS, REF, SPREAD, 18, seed=1, chunk_size=5, out_dir=out, progress=lambda *r: reports.append(r),
                    **KW)
@@ -327,6 +328,7 @@ def test_cli_montecarlo_writes_outputs_and_resumes(tmp_path, capsys):
     p = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
     assert p.returncode == 0, p.stderr
     assert "samples/s" in p.stderr and "ETA" in p.stderr
+    assert f"{2 * len(kept)} of the {n} samples read back from {out / 'chunks'}" in p.stdout  # chunks of 2
     chunks = sorted((out / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == n // 2
     assert {f.name: (f.stat().st_ino, f.stat().st_mtime_ns) for f in kept} == before  # read back, not recomputed

@@ -819,6 +819,9 @@ def _cmd_montecarlo(args) -> int:
         print(f"step check ({len(check.get('samples', []))} samples at dt = {check['refined_dt']:g} s): "
               + ("converged, every figure within 2 %" if check["converged"] else
                  "NOT converged (" + ", ".join(check["failing"]) + "): " + _rerun_hint(check["failing"], check["refined_dt"], args.integrator)))
+    if s["read_back"]:
+        print(f"{s['read_back']} of the {s['samples']} samples read back from {out / 'chunks'} (computed by an earlier "
+              "run of this study)")
     print(f"wrote {out / 'samples.npz'}, {out / 'summary.json'} and PNGs in {out}")
     return 0 if s["ok"] else 1
 
