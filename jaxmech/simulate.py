@@ -404,10 +404,11 @@ a step) and 0.045 → 0.049 s; the final states the same to the bit.  At 0.5 µs
 0.5 s, less than the compilation saved."""
 
 
-def short_run_compiler_options(steps: int) -> dict | None:
-    """:func:`quick_compiler_options` for a run of at most :data:`QUICK_STEPS` steps (everything it compiles for, a
-    check at ``dt/4`` included), else ``None`` (XLA's defaults): what the ``simulate`` and ``animate`` commands pass."""
-    return quick_compiler_options() if steps <= QUICK_STEPS else None
+def short_run_compiler_options(work: int, limit: int = QUICK_STEPS) -> dict | None:
+    """:func:`quick_compiler_options` for work of at most ``limit`` (default: a run of at most :data:`QUICK_STEPS`
+    steps, everything it compiles for, a check at ``dt/4`` included), else ``None`` (XLA's defaults): what the
+    commands pass for a program short beside its compilation (``tune``: steps × plants against its own limit)."""
+    return quick_compiler_options() if work <= limit else None
 
 
 def quick_compiler_options() -> dict | None:

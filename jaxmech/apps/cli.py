@@ -886,7 +886,7 @@ def _cmd_tune(args) -> int:
     from ..io import write_json
     from ..mechanisms import mechanism
     from ..reference import setpoint
-    from ..simulate import quick_compiler_options
+    from ..simulate import short_run_compiler_options
     from .progress import print_tuning_step
 
     mech = mechanism(args.mechanism)
@@ -912,7 +912,7 @@ def _cmd_tune(args) -> int:
     dt, save_every, note = _step(args, mech, geo.q0, geo.q_target, paper.SAVE_DT)  # the paper's gains, where tuning starts
     out = _shared_output(args.out or Path("out") / f"tune-{mech.name}")
     n_plants = args.batch if spread is not None else 1
-    quick = quick_compiler_options() if args.steps * n_plants <= QUICK_TUNE_ROLLOUTS else None
+    quick = short_run_compiler_options(args.steps * n_plants, QUICK_TUNE_ROLLOUTS)
     plants = f"{args.batch} plants" if spread is not None else "the nominal plant"
     print(f"tuning {', '.join(names)} of {mech.name} on {plants}, {args.t_final:g} s at dt = {dt:g} s "
           f"({round(args.t_final / dt)} {args.integrator} steps{note}) ...", file=sys.stderr)

@@ -31,7 +31,7 @@ from ..mechanisms import PAPER_MECHANISMS, mechanism
 from ..montecarlo import STEP_CHECK_SAMPLES, monte_carlo
 from ..paper import CASES, LAMBDA_D, SAVE_DT, T_FINAL
 from ..reference import quintic, spline
-from ..simulate import quick_compiler_options, save_stride, simulate
+from ..simulate import quick_compiler_options, save_stride, short_run_compiler_options, simulate
 from ..terms import model_terms
 from .animate import animate
 from .plotting import panel_figure
@@ -271,10 +271,6 @@ run for less time than they compile (measured: :data:`jaxmech.simulate.QUICK_COM
 studies as :func:`jaxmech.monte_carlo` chooses (:data:`jaxmech.montecarlo.QUICK_SAMPLE_STEPS`)."""
 
 
-def _quick(short: bool) -> dict | None:
-    return quick_compiler_options() if short else None
-
-
 def _paper_step(mech):
     """The paper's set-point as a move from the target to itself (:func:`jaxmech.paper.reference`, ``as_move``): every
     paper row runs so, and the tuned rows' minimum-jerk moves then reuse the programs compiled for them."""
@@ -390,7 +386,8 @@ def _tuned_gains(name, runs, tune_steps, tuned_dir, progress):
              f"{paper.ROBUST_INTEGRATOR[name]}) ...")
     res = tune(mech, objective, paper.reference(mech), names=TUNED_NAMES, init=gains, steps=tune_steps,
                optimizer=lbfgs_optimizer(), t_final=TUNE_T_FINAL, dt=paper.ROBUST_DT[name],
-               integrator=paper.ROBUST_INTEGRATOR[name], compiler_options=_quick(tune_steps <= QUICK_TUNE_STEPS))
+               integrator=paper.ROBUST_INTEGRATOR[name],
+               compiler_options=short_run_compiler_options(tune_steps, QUICK_TUNE_STEPS))
     pinned = f"; at a bound: {describe_at_bounds(res.at_bounds)}" if res.at_bounds else ""
     return res.gains, res.reference, (f"best of {tune_steps} L-BFGS steps of `tuning.tune` (paper objective + "
                                       f"{TUNE_OVERSHOOT_WEIGHT:g} × peak overshoot, torque limit = the paper gains' "
@@ -406,7 +403,7 @@ def _tuned_row(name, runs, cases, draws, tune_steps, tuned_dir, progress) -> dic
     # tuned gains may need a finer step than the paper's: the one at which their figures are converged
     traj, check = convergence.converged_simulation(mech, gains, ref, t_final=T_FINAL, dt=case.dt,
                                                    save_every=save_stride(T_FINAL, case.dt, SAVE_DT),
-                                                   integrator=case.integrator, compiler_options=_quick(True))
+                                                   integrator=case.integrator, compiler_options=quick_compiler_options())
     row = {"source": source, "gains": gains.as_dict(), "dt": check.dt, "step_check": check.as_dict(),
            "reference": {"kind": "setpoint"} if _is_step(ref) else {"kind": ref.kind, "move_time": float(ref.duration)},
            "paper_step_check": cases[name]["step_check"],
@@ -522,9 +519,9 @@ def _case(i, case, progress):
     """``(run, metrics)`` of case ``i`` of :data:`jaxmech.paper.CASES`, its figures checked at a quarter of the step."""
     t0 = time.perf_counter()
     progress(f"[{i}/{len(CASES)}] {case.key}: ε = {case.eps:g}, dt = {case.dt:g} s ({case.integrator}), {T_FINAL:g} s ...")
-    mech, gains, traj = case.run(compiler_options=_quick(True), as_move=True)  # _paper_step
+    mech, gains, traj = case.run(compiler_options=quick_compiler_options(), as_move=True)  # _paper_step
     s = metrics.summary(traj)
-    fine = case.run(refine=convergence.REFINE, compiler_options=_quick(True), as_move=True)[2]  # every figure at dt/4
+    fine = case.run(refine=convergence.REFINE, compiler_options=quick_compiler_options(), as_move=True)[2]  # every figure at dt/4
     check = convergence.compare(s, metrics.summary(fine), case.dt, case.dt / convergence.REFINE,
                                 float(traj.t[1] - traj.t[0]), status=traj.status)
     s["step_check"] = check.as_dict()
