@@ -13,12 +13,13 @@ from jaxmech.apps.cli import main
 
 
 def run_cli(*args, tmp_path=None):
-    """Run the CLI in a subprocess (as a user would), returning (rc, stdout, stderr)."""
+    """Run the CLI in a subprocess (as a user would: its output to pipes, buffered), returning (rc, stdout, stderr)."""
     env_cache = {"JAXMECH_CACHE_DIR": str(tmp_path / "cache")} if tmp_path else {}
     import os
 
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
     p = subprocess.run([sys.executable, "-m", "jaxmech", *args], capture_output=True, text=True,
-                       env={**os.environ, **env_cache}, timeout=600)
+                       env={**env, **env_cache}, timeout=600)
     return p.returncode, p.stdout, p.stderr
 
 
@@ -234,6 +235,18 @@ def test_help_explains_units():
     assert rc == 0
     for text in ("[1/s]", "[rad]", "[s]", "[N]", "--friction", "--formulation"):
         assert text in out
+
+
+def test_the_command_ends_with_mains_status_and_all_of_its_output(capsys):
+    """The command's process ends without the interpreter's teardown (``jaxmech.apps.cli.run``): what it printed, to a
+    pipe, arrives whole, and its exit status is main's."""
+    rc, out, err = run_cli("models")
+    assert (rc, err) == (0, "")
+    assert main(["models"]) == 0
+    assert out == capsys.readouterr().out
+    rc, out, err = run_cli("simulate", "no_such_mechanism")
+    assert (rc, out) == (2, "") and err.count("\n") == 1
+    assert err.startswith("jaxmech: error: unknown mechanism 'no_such_mechanism'")
 
 
 def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):

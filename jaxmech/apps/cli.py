@@ -10,6 +10,7 @@ computed and exits 1.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import hashlib
 import importlib
@@ -1106,5 +1107,21 @@ def main(argv=None) -> int:
         return 130
 
 
+def run() -> None:
+    """The ``jaxmech`` command (console script and ``python -m jaxmech``): :func:`main`, then the exit handlers
+    (JAX's, which also shut a distributed run down; matplotlib's), then the process ends without the interpreter's
+    teardown, in which Python freed every traced program, compiled executable and array one object at a time:
+    0.4–0.6 s after ``jaxmech montecarlo slider_crank --n 10000`` (docs/performance.md).  Every file the command
+    writes is closed by then; stdout and stderr are flushed here."""
+    rc = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (BrokenPipeError, ValueError):  # a reader that went away, or a stream already closed
+            pass
+    atexit._run_exitfuncs()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
