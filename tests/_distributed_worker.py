@@ -80,4 +80,6 @@ def tune(out: Path):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from jaxmech.apps.cli import end
+
+    end(main())  # as the jaxmech command ends: jax.distributed shut down without JAX's exit handler

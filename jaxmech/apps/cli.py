@@ -1108,17 +1108,29 @@ def main(argv=None) -> int:
 
 
 def run() -> None:
-    """The ``jaxmech`` command (console script and ``python -m jaxmech``): :func:`main`, then the exit handlers
-    (JAX's, which also shut a distributed run down; matplotlib's), then the process ends without the interpreter's
-    teardown, in which Python freed every traced program, compiled executable and array one object at a time:
-    0.4–0.6 s after ``jaxmech montecarlo slider_crank --n 10000`` (docs/performance.md).  Every file the command
-    writes is closed by then; stdout and stderr are flushed here."""
-    rc = main()
+    """The ``jaxmech`` command (console script and ``python -m jaxmech``): :func:`main`, then :func:`end`."""
+    end(main())
+
+
+def end(rc: int) -> None:
+    """End the process with status ``rc`` without the interpreter's teardown and without JAX's exit handler, which
+    frees every compiled program and cache one by one (2.8 s after ``jaxmech reproduce``; with Python's teardown
+    0.5 s after a 10,000-sample study: docs/performance.md).  What that handler also does is done here: wait for
+    JAX's pending effects and shut ``jax.distributed`` down (nothing when it was not started); the other exit handlers
+    (matplotlib's) run; stdout and stderr are flushed.  Every file a command writes is closed by then."""
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (BrokenPipeError, ValueError):  # a reader that went away, or a stream already closed
             pass
+    if "jax" in sys.modules:  # not imported by --help or a usage error
+        import jax
+
+        jax.effects_barrier()
+        jax.distributed.shutdown()
+        jax_exit = getattr(sys.modules.get("jax._src.api"), "clean_up", None)
+        if jax_exit is not None:
+            atexit.unregister(jax_exit)
     atexit._run_exitfuncs()
     os._exit(rc)
 
