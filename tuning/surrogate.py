@@ -30,6 +30,7 @@ validated with the user's real law (``sat`` at that ``ε``) on held-out plants.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -137,8 +138,14 @@ def reference_floor(mech, reference, dt: float, kappa: float = 1.0, samples: int
     On the sliding surface ``q ≈ q_d``, so ``Y1 ≈ M L q̈_d + N1 q̇_d + N_G``; the ``p``-norm over
     ``samples`` times in ``[0, duration]`` (a set-point: its end point alone) is a smooth upper
     bound of the maximum (within ``samples^(1/p)`` = 1.35 of it at the defaults), so ``ρ`` is
-    differentiable in the reference's parameters (move time, knots).
+    differentiable in the reference's parameters (move time, knots).  Jitted: called outside a trace (a tuner's
+    floor for its result), op by op it compiled some hundred one-operation programs (6.6 s for the slider-crank).
     """
+    return _reference_floor(mech, reference, dt, kappa, samples, p, alpha)
+
+
+@functools.partial(jax.jit, static_argnames=("samples",))
+def _reference_floor(mech, reference, dt, kappa, samples, p, alpha):
     if reference.kind in ("quintic", "spline"):
         ts = reference.duration * jnp.linspace(0.0, 1.0, samples)
     else:
@@ -165,16 +172,23 @@ def layer_floor(mech, gains: jm.Gains, reference, q0, dt: float, t_final: float,
     (:func:`max_layer_rate`).
     """
     tr = _run(mech, gains, reference, q0, dt, t_final, switching)
-    ratio, _ = jax.vmap(lambda t, q, qd: switching_rate(mech, gains, reference, t, q, qd))(tr.t, tr.q, tr.qd)
-    return float(dt * jnp.max(ratio) / kappa)
+    ratio, _ = _largest_rates(mech, gains, reference, tr.t, tr.q, tr.qd)
+    return float(dt * ratio / kappa)
 
 
 def max_layer_rate(mech, gains: jm.Gains, reference, q0, dt: float, t_final: float, *,
                    switching: str = "sat") -> float:
     """``max_t r_sw dt`` along a run of ``mech`` (below ~1 the layer is resolved, above 2.79 RK4 chatters in it)."""
     tr = _run(mech, gains, reference, q0, dt, t_final, switching)
-    _, rate = jax.vmap(lambda t, q, qd: switching_rate(mech, gains, reference, t, q, qd))(tr.t, tr.q, tr.qd)
-    return float(dt * jnp.max(rate))
+    _, rate = _largest_rates(mech, gains, reference, tr.t, tr.q, tr.qd)
+    return float(dt * rate)
+
+
+@jax.jit
+def _largest_rates(mech, gains, reference, t, q, qd):
+    """The largest :func:`switching_rate` ``(ratio, rate)`` over the states of a run (jitted, as :func:`reference_floor`)."""
+    ratio, rate = jax.vmap(lambda t_, q_, qd_: switching_rate(mech, gains, reference, t_, q_, qd_))(t, q, qd)
+    return jnp.max(ratio), jnp.max(rate)
 
 
 def _run(mech, gains, reference, q0, dt, t_final, switching):
