@@ -27,7 +27,12 @@ and with one coordinate every definition is the scalar one).
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
+
+from .simulate import quick_compiler_options
 
 
 def _step(traj):
@@ -122,5 +127,13 @@ def compute(traj) -> dict:
 
 
 def summary(traj) -> dict:
-    """All metrics of one trajectory as a dict of floats (for JSON reports)."""
-    return {k: float(v) for k, v in compute(traj).items()}
+    """All metrics of one trajectory as a dict of floats (for JSON reports).
+
+    One compiled program (XLA's quick options: it runs once, on a few hundred samples): op by op, a trajectory's first
+    summary compiled some hundred one-operation programs (1.4 s for a slider-crank run against 0.2 s; the same values)."""
+    return {k: float(v) for k, v in _compute_compiled()(traj).items()}
+
+
+@functools.cache
+def _compute_compiled():
+    return jax.jit(compute, compiler_options=quick_compiler_options())
